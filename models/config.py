@@ -1,0 +1,124 @@
+"""Typed configuration of the SaliencyI2PLoc model family and its losses.
+
+Every field is read by the model or the loss (a test builds each switch and checks that it
+changes something). `[paper]` / `[code]` mark where the paper and the released code differ;
+the paper's behaviour is the default and the released code's is a selectable variant.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ModelConfig(_Strict):
+    # --- image tower (ViT, timm layout) ---
+    image_size: tuple[int, int] = (512, 1024)  # (H, W) of the equirectangular panorama
+    image_tokenizer: Literal["patch", "spherical"] = "patch"  # "spherical" = SphereCNN hybrid stem
+    patch_size: int = Field(16, ge=2)  # patch tokenizer stride; the spherical stem reaches the same grid
+    image_dim: int = Field(384, ge=8)
+    image_depth: int = Field(12, ge=1)
+    image_heads: int = Field(6, ge=1)
+    image_trainable_blocks: int = Field(4, ge=0)  # last k ViT blocks train, earlier ones are frozen
+    image_token_l2: bool = False  # [code] L2-normalise each image token before aggregation
+    spherical_pool_grid: tuple[int, int] | None = None  # [code] avg-pool the stem's grid, e.g. (14, 14)
+    pretrained: str | None = None  # local timm ViT checkpoint (state dict); nothing is downloaded
+
+    # --- point tower ---
+    point_tokens: int = Field(3072, ge=1)  # G: number of FPS centres = 3D tokens
+    group_size: int = Field(32, ge=1)  # k: neighbours per group, centre included
+    pointnet_widths: tuple[int, int, int, int] = (128, 256, 512, 1024)  # mini-PointNet channels
+    point_tokenizer_l2: bool = False  # [code] L2-normalise before and after the token projection
+    point_dim: int = Field(384, ge=8)
+    point_depth: int = Field(12, ge=1)
+    point_heads: int = Field(3, ge=1)
+    point_cls_token: bool = False  # [paper] no class token; [code] one, with its own position
+
+    mlp_ratio: float = Field(4.0, gt=0)
+
+    # --- saliency-guided aggregation ("Attn") ---
+    saliency: bool = True
+    saliency_source: Literal["attention", "code_proxy"] = "attention"  # real last-block attention / [code]
+    saliency_heads: Literal["mean", "sum"] = "mean"  # reduction over heads
+    saliency_weighting: Literal["normalized", "sigmoid"] = "normalized"  # mean-1 weights / [code] sigmoid
+    aggregate_cls: bool = False  # [code] keep the CLS token in the aggregated set
+
+    # --- NetVLAD ---
+    aggregator: Literal["netvlad", "loupe"] = "loupe"  # loupe = released-code variant (BN logits, gating)
+    clusters: int = Field(64, ge=1)  # K
+    descriptor_dim: int = Field(256, ge=1)  # D_g, output descriptor size (L2-normalised)
+
+    @model_validator(mode="after")
+    def _check(self) -> ModelConfig:
+        h, w = self.image_size
+        if h % self.patch_size or w % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size={self.patch_size}")
+        if self.image_dim % self.image_heads:
+            raise ValueError(f"image_dim={self.image_dim} must be divisible by image_heads={self.image_heads}")
+        if self.point_dim % self.point_heads:
+            raise ValueError(f"point_dim={self.point_dim} must be divisible by point_heads={self.point_heads}")
+        if self.image_trainable_blocks > self.image_depth:
+            raise ValueError(
+                f"image_trainable_blocks={self.image_trainable_blocks} exceeds image_depth={self.image_depth}"
+            )
+        return self
+
+
+class LossConfig(_Strict):
+    infonce: Literal["one_way", "symmetric", "joint"] = "one_way"  # [paper] one_way; [code] joint
+    temperature: float = Field(0.07, gt=0)  # tau
+    learnable_temperature: bool = False
+    euc_weight: float = Field(1.0, ge=0)  # lambda
+    hyp_weight: float = Field(2.0, ge=0)  # beta
+    angle_weight: float = Field(0.0, ge=0)  # [code] RKD angle term (released config: 2.0, others 0)
+    euc_relation: Literal["dot", "distance"] = "dot"  # [paper] dot product; [code] mean-normalised distance
+    hyp_curvature: float = Field(0.1, gt=0)  # c of the Poincare ball
+    relation_loss: Literal["mse", "smooth_l1"] = "mse"  # [paper] MSE; [code] smooth-L1
+
+
+# Model sizes per preset; training / data defaults per preset live in orchestrator.config.
+MODEL_PRESETS: dict[str, dict] = {
+    # The paper's sizes: 512x1024 panorama, ViT-S/16 with the last 4 blocks trainable,
+    # 3072 x 32 point groups, 12 x 384 point transformer, K = 64, 256-d descriptors.
+    "paper": {},
+    # A few minutes per run on a workstation CPU: same structure, fewer and narrower blocks.
+    "small": {
+        "image_size": (128, 256),
+        "image_dim": 192,
+        "image_depth": 4,
+        "image_heads": 3,
+        "image_trainable_blocks": 4,
+        "point_tokens": 256,
+        "group_size": 32,
+        "pointnet_widths": (64, 128, 256, 512),
+        "point_dim": 192,
+        "point_depth": 4,
+        "point_heads": 3,
+        "clusters": 16,
+        "descriptor_dim": 128,
+    },
+    # Seconds per epoch on 2 CPU cores: tests and the demo.
+    "tiny": {
+        "image_size": (64, 128),
+        "patch_size": 8,
+        "image_dim": 64,
+        "image_depth": 2,
+        "image_heads": 2,
+        "image_trainable_blocks": 2,
+        "point_tokens": 64,
+        "group_size": 16,
+        "pointnet_widths": (32, 64, 128, 256),
+        "point_dim": 64,
+        "point_depth": 2,
+        "point_heads": 2,
+        "clusters": 8,
+        "descriptor_dim": 64,
+    },
+}
+
+LOSS_PRESETS: dict[str, dict] = {"paper": {}, "small": {}, "tiny": {}}

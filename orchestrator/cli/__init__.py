@@ -1,0 +1,1 @@
+"""The `i2ploc` command line: one typer sub-app per command group, composed in main.py."""

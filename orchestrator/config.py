@@ -1,0 +1,223 @@
+"""RunConfig = data + model + loss + train + eval, built from a preset plus dotted overrides.
+
+A run is identified by the hash of its resolved config (`config_hash`), which is what makes
+studies resumable and free of duplicates.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import hashlib
+import json
+from collections.abc import Iterable, Mapping
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from models.config import LOSS_PRESETS, MODEL_PRESETS, LossConfig, ModelConfig
+from orchestrator.errors import ConfigError
+
+PresetName = Literal["paper", "small", "tiny"]
+PRESETS: tuple[str, ...] = ("paper", "small", "tiny")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DataConfig(_Strict):
+    path: str = "data/synth"  # a prepared dataset (`i2ploc data prepare` / `i2ploc data synth`)
+    num_points: int = Field(20480, ge=1)  # [code] points sampled per submap before grouping
+    augment_yaw: bool = False  # same random yaw for panorama (roll) and points (rotation about z)
+    color_jitter: float = Field(0.5, ge=0, le=1)  # [code] probability of colour jitter + small affine
+    workers: int = Field(2, ge=0)  # DataLoader worker processes
+    cache: bool = True  # on-disk grouping cache keyed by (file, N, G, k)
+    train_sequences: tuple[str, ...] | None = None  # None: as listed in the dataset's own split file
+    val_sequences: tuple[str, ...] | None = None
+    test_sequences: tuple[str, ...] | None = None
+
+
+class TrainConfig(_Strict):
+    epochs: int = Field(100, ge=0)
+    batch_size: int = Field(4, ge=2)  # InfoNCE negatives stay within one micro-batch
+    grad_accum: int = Field(64, ge=1)
+    optimizer: Literal["sgd", "adamw"] = "sgd"
+    momentum: float = Field(0.9, ge=0, lt=1)  # [code] 0.999
+    lr_image: float = Field(1e-4, ge=0)
+    lr_point: float = Field(1e-5, ge=0)
+    lr_aggregator: float = Field(5e-4, ge=0)
+    weight_decay: float = Field(1e-3, ge=0)
+    weight_decay_aggregator: float = Field(1e-3, ge=0)  # [code] 5e-4 by accident
+    warmup_epochs: int = Field(3, ge=0)
+    warmup_start_lr: float = Field(5e-6, ge=0)
+    min_lr: float = Field(1e-7, ge=0)
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 where it was measured faster
+    seed: int = 0
+    max_minutes: float | None = Field(None, gt=0)  # wall-clock budget; stops after the running epoch
+    log_every: int = Field(10, ge=1)  # optimiser steps between step-metric batches
+
+
+class EvalConfig(_Strict):
+    positive_radius: float = Field(20.0, gt=0)  # metres, planar, inclusive
+    recall_at: tuple[int, ...] = (1, 5, 10, 15, 20)
+    no_positive: Literal["exclude", "fail"] = "exclude"  # queries without positive: excluded / failures
+    batch_size: int = Field(16, ge=1)
+    select_metric: str = "recall@1"  # validation metric that picks the best checkpoint
+
+
+class RunConfig(_Strict):
+    preset: PresetName = "tiny"
+    data: DataConfig = DataConfig()
+    model: ModelConfig = ModelConfig()
+    loss: LossConfig = LossConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+
+
+# Training / data defaults per preset (model sizes: models.config.MODEL_PRESETS).
+_RUN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},
+    "small": {
+        "data": {"num_points": 8192},
+        "train": {"epochs": 20, "batch_size": 16, "grad_accum": 1, "optimizer": "adamw", "lr_image": 3e-4,
+                  "lr_point": 3e-4, "lr_aggregator": 1e-3, "weight_decay": 0.05, "weight_decay_aggregator": 0.05,
+                  "warmup_epochs": 1, "warmup_start_lr": 1e-5, "min_lr": 1e-6},
+        "eval": {"batch_size": 32},
+    },
+    "tiny": {
+        "data": {"num_points": 2048, "workers": 0},
+        "train": {"epochs": 8, "batch_size": 16, "grad_accum": 1, "optimizer": "adamw", "lr_image": 1e-3,
+                  "lr_point": 1e-3, "lr_aggregator": 2e-3, "weight_decay": 0.01, "weight_decay_aggregator": 0.01,
+                  "warmup_epochs": 1, "warmup_start_lr": 1e-4, "min_lr": 1e-5, "log_every": 5},
+        "eval": {"batch_size": 64},
+    },
+}
+
+
+def preset_dict(preset: str) -> dict[str, Any]:
+    """The nested dict of a preset's values (only what differs from the field defaults)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}{_suggest(preset, PRESETS)}; choose one of {', '.join(PRESETS)}")
+    out = copy.deepcopy(_RUN_PRESETS[preset])
+    out["preset"] = preset
+    out["model"] = {**copy.deepcopy(MODEL_PRESETS[preset]), **out.get("model", {})}
+    out["loss"] = {**copy.deepcopy(LOSS_PRESETS[preset]), **out.get("loss", {})}
+    return out
+
+
+def resolve_config(
+    *, preset: str = "tiny", overrides: Mapping[str, Any] | None = None, source: str = "--set"
+) -> RunConfig:
+    """Build a RunConfig from a preset and dotted overrides {"loss.euc_weight": 0, ...}.
+
+    `source` names where the overrides came from (a study file row, `--set`) in error messages.
+    """
+    tree = preset_dict(preset)
+    for dotted, value in (overrides or {}).items():
+        set_dotted(tree, dotted, value, source=source)
+    return validate_tree(tree, source=source)
+
+
+def validate_tree(tree: Mapping[str, Any], *, source: str) -> RunConfig:
+    try:
+        return RunConfig.model_validate(tree)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source=source)) from None
+
+
+def set_dotted(tree: dict[str, Any], dotted: str, value: Any, *, source: str) -> None:
+    """Set tree[a][b] = value for "a.b", checking each key against the schema first."""
+    parts = dotted.split(".")
+    model: type[BaseModel] | None = RunConfig
+    node = tree
+    for depth, key in enumerate(parts):
+        fields = model.model_fields if model is not None else {}
+        if key not in fields:
+            where = ".".join(parts[:depth]) or "the config"
+            raise ConfigError(
+                f"{source}: unknown key {dotted!r} ({key!r} is not a field of {where}"
+                f"{_suggest(key, fields)})"
+            )
+        if depth == len(parts) - 1:
+            node[key] = value
+            return
+        annotation = fields[key].annotation
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            raise ConfigError(f"{source}: {'.'.join(parts[: depth + 1])!r} is a value, not a section (in {dotted!r})")
+        model = annotation
+        node = node.setdefault(key, {})
+
+
+def parse_set_options(items: Iterable[str]) -> dict[str, Any]:
+    """Parse `--set a.b=value` strings; values are YAML scalars or flow collections."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected key=value, e.g. --set loss.euc_weight=0.5")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as err:
+            raise ConfigError(f"--set {item!r}: value is not valid YAML ({err.problem})") from None
+        out[key.strip()] = value
+    return out
+
+
+def config_hash(cfg: RunConfig) -> str:
+    """Stable 12-hex-digit identity of a resolved config (canonical JSON, sorted keys)."""
+    blob = json.dumps(cfg.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def flatten_config(cfg: RunConfig) -> dict[str, str]:
+    """{"model.saliency": "True", ...}: the form MLflow params and report columns use."""
+    out: dict[str, str] = {}
+
+    def walk(prefix: str, value: Any) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else k, v)
+        else:
+            out[prefix] = json.dumps(value) if isinstance(value, list | tuple) else str(value)
+
+    walk("", cfg.model_dump(mode="json"))
+    return out
+
+
+def config_to_yaml(cfg: RunConfig) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def format_validation_error(err: ValidationError, *, source: str) -> str:
+    """One line per problem: `source: key.path: what was expected, got what`."""
+    lines = []
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"] if not isinstance(p, int)) or "config"
+        if e["type"] == "extra_forbidden":
+            key = str(e["loc"][-1])
+            parent = _model_at(e["loc"][:-1])
+            hint = _suggest(key, parent.model_fields) if parent else ""
+            lines.append(f"{source}: unknown key {path!r}{hint}")
+            continue
+        msg = e["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        lines.append(f"{source}: {path}: {msg}, got {e.get('input')!r}")
+    return "; ".join(lines)
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    model: type[BaseModel] = RunConfig
+    for key in loc:
+        field = model.model_fields.get(str(key))
+        if field is None or not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            return None
+        model = field.annotation
+    return model
+
+
+def _suggest(word: str, choices: Iterable[str]) -> str:
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
