@@ -1,0 +1,93 @@
+"""RunConfig resolution: presets, dotted overrides, errors with key paths, stable hashes."""
+
+from __future__ import annotations
+
+import pytest
+
+from orchestrator.config import (
+    PRESETS,
+    config_hash,
+    flatten_config,
+    parse_set_options,
+    resolve_config,
+)
+from orchestrator.errors import ConfigError
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_resolves(preset: str) -> None:
+    cfg = resolve_config(preset=preset)
+    assert cfg.preset == preset
+    h, w = cfg.model.image_size
+    assert h % cfg.model.patch_size == 0 and w % cfg.model.patch_size == 0
+
+
+def test_paper_preset_has_the_papers_sizes() -> None:
+    m = resolve_config(preset="paper").model
+    assert (m.image_size, m.image_dim, m.image_depth, m.image_trainable_blocks) == ((512, 1024), 384, 12, 4)
+    assert (m.point_tokens, m.group_size, m.point_depth, m.point_dim, m.clusters, m.descriptor_dim) == (
+        3072, 32, 12, 384, 64, 256)
+
+
+def test_override_applies_and_changes_hash() -> None:
+    base = resolve_config(preset="tiny")
+    changed = resolve_config(preset="tiny", overrides={"loss.euc_weight": 0.5, "model.saliency": False})
+    assert changed.loss.euc_weight == 0.5 and changed.model.saliency is False
+    assert config_hash(base) != config_hash(changed)
+    assert config_hash(base) == config_hash(resolve_config(preset="tiny"))
+
+
+def test_override_equal_to_default_keeps_hash() -> None:
+    base = resolve_config(preset="tiny")
+    same = resolve_config(preset="tiny", overrides={"loss.euc_weight": base.loss.euc_weight})
+    assert config_hash(base) == config_hash(same)
+
+
+def test_unknown_key_suggests_close_match() -> None:
+    with pytest.raises(ConfigError, match=r"loss\.euc_wieght.*did you mean 'euc_weight'"):
+        resolve_config(preset="tiny", overrides={"loss.euc_wieght": 1})
+
+
+def test_unknown_section_is_named() -> None:
+    with pytest.raises(ConfigError, match=r"'modle' is not a field of the config; did you mean 'model'"):
+        resolve_config(preset="tiny", overrides={"modle.saliency": False})
+
+
+def test_bad_value_names_key_and_value() -> None:
+    with pytest.raises(ConfigError, match=r"model\.saliency_heads: .*'max'"):
+        resolve_config(preset="tiny", overrides={"model.saliency_heads": "max"})
+
+
+def test_value_is_not_a_section() -> None:
+    with pytest.raises(ConfigError, match="is a value, not a section"):
+        resolve_config(preset="tiny", overrides={"loss.temperature.x": 1})
+
+
+def test_unknown_preset() -> None:
+    with pytest.raises(ConfigError, match="unknown preset 'tinyy'; did you mean 'tiny'"):
+        resolve_config(preset="tinyy")
+
+
+def test_cross_field_check_reports_message() -> None:
+    with pytest.raises(ConfigError, match="multiple of patch_size"):
+        resolve_config(preset="tiny", overrides={"model.image_size": [60, 128]})
+
+
+def test_parse_set_options_yaml_values() -> None:
+    parsed = parse_set_options(["loss.temperature=0.05", "model.saliency=off", "model.image_size=[32, 64]",
+                                "model.pretrained=weights/vit.pth"])
+    assert parsed == {"loss.temperature": 0.05, "model.saliency": False, "model.image_size": [32, 64],
+                      "model.pretrained": "weights/vit.pth"}
+
+
+@pytest.mark.parametrize("bad", ["novalue", "=3", "a.b=[1, 2"])
+def test_parse_set_options_rejects(bad: str) -> None:
+    with pytest.raises(ConfigError, match="--set"):
+        parse_set_options([bad])
+
+
+def test_flatten_config_keys_are_dotted() -> None:
+    flat = flatten_config(resolve_config(preset="tiny"))
+    assert flat["loss.euc_weight"] == "1.0"
+    assert flat["model.image_size"] == "[64, 128]"
+    assert all(isinstance(v, str) for v in flat.values())
