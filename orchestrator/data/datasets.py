@@ -1,0 +1,604 @@
+"""torch Datasets over a prepared dataset (`i2ploc data prepare` / `i2ploc data synth` output).
+
+Items are dicts of tensors, so the default collate works:
+- train: {"image", "neighborhoods", "centers", "position", "index"}: every frame of the train
+  sequences, its image with its own submap.
+- eval queries: {"image", "position", "index"}; eval database: {"neighborhoods", "centers",
+  "position", "index"}: the val / test sequences' frames by role.
+
+Point sampling policy (num_points = N, per submap):
+- Non-finite rows are dropped first; a submap with no finite point is a DataError.
+- Eval: one FIXED subsample per item, seeded by (run seed, submap path), so evaluation is
+  deterministic across reads, Dataset instances and processes.
+- Train: each access draws one of TRAIN_SUBSAMPLE_POOL fixed subsamples per submap (seeded by
+  (run seed, submap path, pool index)) at random. A fresh subsample per access would make the
+  grouping cache useless for training; a pool of 8 keeps most of the augmentation (the
+  released code's random 20480-of-the-submap draw) while the cache fills within 8 epochs. The
+  pool semantics do not depend on `data.cache`: the cache only saves time.
+- Fewer finite points than N: every point is taken once and the rest are drawn with
+  replacement; the duplicates are harmless for FPS/kNN. build_datasets warns once, listing how
+  many submaps are short (from their file sizes); a submap made short by non-finite rows is
+  warned about when it is first read (once per file and loader process).
+
+Randomness (pool index, yaw, colour jitter) comes from torch's RNG, which DataLoader seeds per
+worker from the main process's generator, so a seeded trainer gets reproducible epochs and
+successive epochs differ.
+
+Yaw augmentation (panoramas only): roll the resized panorama right by s columns and rotate the
+points about z by -2*pi*s/W. Panorama column c looks along longitude pi - 2*pi*(c + 0.5)/W
+(see orchestrator/data/camera.py: centre column forward, longitude counter-clockwise from +x),
+so content moving right by s columns has its longitude decreased by 2*pi*s/W; the Velodyne and
+vehicle frames share the z axis, so the same yaw applies to the submap. Grouping commutes with
+the rotation (distances are unchanged), so it is applied to the groups after the cache.
+
+Evaluation splits with several sequences: the protocol matches queries only against the
+database of the same sequence, so each sequence's positions are shifted by SEQUENCE_SEPARATION_M
+along east (sequence order as in the split) - no cross-sequence pair is ever within any
+sensible positive radius - and `EvalSplit.per_sequence` also gives each sequence on its own.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import torch
+import yaml
+from numpy.typing import NDArray
+from torch.utils.data import Dataset
+from torchvision.transforms import v2
+
+from models.config import ModelConfig
+from orchestrator.config import DataConfig
+from orchestrator.data.cache import GroupCache
+from orchestrator.data.grouping import gather_groups, group_indices
+from orchestrator.errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+FORMAT = "i2ploc-prepared/1"
+SOURCES = ("synthetic", "kitti360", "kitti")
+SPLITS = ("train", "val", "test")
+ROLES = ("query", "database")
+INDEX_COLUMNS = ("frame", "east", "north", "role", "image", "submap")
+IMAGE_MEAN = (0.396, 0.453, 0.490)  # [code] normalisation of the image tower's input
+IMAGE_STD = (0.316, 0.344, 0.370)
+TRAIN_SUBSAMPLE_POOL = 8  # fixed subsamples per training submap (see the module docstring)
+SEQUENCE_SEPARATION_M = 1.0e7  # east offset between sequences of one evaluation split
+_POINT_BYTES = 16  # float32 x, y, z, intensity
+
+Split = Literal["train", "val", "test"]
+Role = Literal["query", "database"]
+
+
+# --------------------------------------------------------------------------- parsed dataset
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    sequence: str
+    frame: int
+    east: float
+    north: float
+    role: Role
+    image: str  # relative to the dataset root, as in index.csv
+    submap: str
+    submap_rows: int  # points in the submap file (from its size; non-finite rows included)
+
+
+@dataclass(frozen=True)
+class SequenceInfo:
+    name: str
+    split: Split  # as written in dataset.yaml (DataConfig may override it)
+    frames: tuple[FrameRecord, ...]
+
+
+@dataclass(frozen=True)
+class PreparedDataset:
+    root: Path
+    source: str
+    image_size: tuple[int, int]  # (H, W) of the stored images
+    sequences: Mapping[str, SequenceInfo]
+    skipped: tuple[Any, ...]
+
+    def sequences_in(self, split: Split) -> tuple[str, ...]:
+        return tuple(name for name, seq in self.sequences.items() if seq.split == split)
+
+
+def open_dataset(root: Path) -> PreparedDataset:
+    """Parse DIR/dataset.yaml and every listed sequence's index.csv; DataError on any problem.
+
+    Checks that every indexed image and submap exists and that submap sizes are a positive
+    multiple of 16 bytes (what can be told without reading the files).
+    """
+    root = Path(root)
+    meta_path = root / "dataset.yaml"
+    if not meta_path.is_file():
+        raise DataError(f"{meta_path}: missing (not a prepared dataset; run `i2ploc data synth` or `data prepare`)")
+    try:
+        meta = yaml.safe_load(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise DataError(f"{meta_path}: unreadable ({_one_line(err)})") from None
+    if not isinstance(meta, dict):
+        raise DataError(f"{meta_path}: expected a mapping at the top level, got {type(meta).__name__}")
+    if meta.get("format") != FORMAT:
+        raise DataError(f"{meta_path}: format must be {FORMAT!r}, got {meta.get('format')!r}")
+    source = meta.get("source")
+    if source not in SOURCES:
+        raise DataError(f"{meta_path}: source must be one of {', '.join(SOURCES)}, got {source!r}")
+    size = meta.get("image_size")
+    if not (isinstance(size, list | tuple) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise DataError(f"{meta_path}: image_size must be [H, W] positive integers, got {size!r}")
+    seqs = meta.get("sequences")
+    if not isinstance(seqs, dict) or not seqs:
+        raise DataError(f"{meta_path}: sequences must be a non-empty mapping, got {seqs!r}")
+    skipped = meta.get("skipped") or []
+    if not isinstance(skipped, list):
+        raise DataError(f"{meta_path}: skipped must be a list, got {type(skipped).__name__}")
+
+    sequences: dict[str, SequenceInfo] = {}
+    for name, entry in seqs.items():
+        name = str(name)
+        if not isinstance(entry, dict):
+            raise DataError(f"{meta_path}: sequences.{name} must be a mapping with split and frames")
+        split = entry.get("split")
+        if split not in SPLITS:
+            raise DataError(f"{meta_path}: sequences.{name}.split must be one of {', '.join(SPLITS)}, got {split!r}")
+        frames = _read_index(root=root, sequence=name)
+        expected = entry.get("frames")
+        if expected != len(frames):
+            raise DataError(
+                f"{root / name / 'index.csv'}: has {len(frames)} frames, dataset.yaml sequences.{name}.frames says {expected!r}"
+            )
+        sequences[name] = SequenceInfo(name=name, split=split, frames=frames)
+    return PreparedDataset(
+        root=root, source=source, image_size=(size[0], size[1]), sequences=sequences, skipped=tuple(skipped)
+    )
+
+
+def _read_index(*, root: Path, sequence: str) -> tuple[FrameRecord, ...]:
+    path = root / sequence / "index.csv"
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            columns = tuple(reader.fieldnames or ())
+            missing = [c for c in INDEX_COLUMNS if c not in columns]
+            if missing:
+                raise DataError(f"{path}: missing column(s) {', '.join(missing)} (header: {','.join(columns)!r})")
+            rows = [(reader.line_num, row) for row in reader]
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing (dataset.yaml lists sequence {sequence!r})") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise DataError(f"{path}: unreadable ({_one_line(err)})") from None
+
+    records: list[FrameRecord] = []
+    seen: set[int] = set()
+    for line, row in rows:
+        where = f"{path}: line {line}"
+        if None in row or any(row[c] is None for c in INDEX_COLUMNS):
+            raise DataError(f"{where}: expected {len(columns)} fields")
+        try:
+            frame = int(row["frame"])
+        except ValueError:
+            raise DataError(f"{where}: frame {row['frame']!r} is not an integer") from None
+        if frame in seen:
+            raise DataError(f"{where}: frame {frame} appears twice")
+        seen.add(frame)
+        coords = []
+        for col in ("east", "north"):
+            try:
+                value = float(row[col])
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                raise DataError(f"{where}: {col} {row[col]!r} is not a finite number")
+            coords.append(value)
+        role = row["role"]
+        if role not in ROLES:
+            raise DataError(f"{where}: unknown role {role!r} (expected query or database)")
+        for col in ("image", "submap"):
+            rel = row[col]
+            if not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
+                raise DataError(f"{where}: {col} path {rel!r} must be relative to the dataset directory")
+            target = root / rel
+            if not target.is_file():
+                raise DataError(f"{target}: missing ({col} of frame {frame} in {path})")
+        nbytes = (root / row["submap"]).stat().st_size
+        if nbytes == 0 or nbytes % _POINT_BYTES:
+            raise DataError(
+                f"{root / row['submap']}: size {nbytes} bytes is not a positive multiple of 16 (float32 x, y, z, intensity)"
+            )
+        records.append(
+            FrameRecord(sequence=sequence, frame=frame, east=coords[0], north=coords[1], role=role,
+                        image=row["image"], submap=row["submap"], submap_rows=nbytes // _POINT_BYTES)
+        )
+    return tuple(records)
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())
+
+
+# --------------------------------------------------------------------------- pure helpers
+
+
+def derive_seed(*parts: object) -> int:
+    """A 63-bit seed from any parts, stable across processes (unlike hash())."""
+    digest = hashlib.sha256("|".join(str(p) for p in parts).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def subsample_indices(*, candidates: NDArray[np.integer], num_points: int, seed: int) -> NDArray[np.int64]:
+    """`num_points` of `candidates` (row indices): without replacement when there are enough,
+    else all of them once plus the rest drawn with replacement."""
+    rng = np.random.default_rng(seed)
+    m = len(candidates)
+    if m >= num_points:
+        return np.asarray(candidates[rng.choice(m, size=num_points, replace=False)], dtype=np.int64)
+    extra = rng.integers(0, m, size=num_points - m)
+    return np.asarray(candidates[np.concatenate([rng.permutation(m), extra])], dtype=np.int64)
+
+
+def yaw_for_roll(*, shift_columns: int, width: int) -> float:
+    """Rotation about z (radians, counter-clockwise from above) matching a panorama rolled right by
+    `shift_columns` (np.roll along the width): longitude decreases as columns increase."""
+    return -2.0 * math.pi * shift_columns / width
+
+
+def rotate_about_z(points: NDArray[np.floating], *, angle: float) -> NDArray[np.float32]:
+    """Points (..., 3) rotated by `angle` radians about +z (counter-clockwise seen from above)."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)
+    return (np.asarray(points, dtype=np.float32) @ rot.T).astype(np.float32)
+
+
+def normalize_image(image: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(H, W, 3) RGB in [0, 1] -> normalised with IMAGE_MEAN / IMAGE_STD."""
+    return ((image - np.asarray(IMAGE_MEAN, np.float32)) / np.asarray(IMAGE_STD, np.float32)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- readers
+
+
+def read_submap(path: Path) -> NDArray[np.float32]:
+    """float32 (M, 4) rows of a .bin submap; DataError when missing, truncated or empty."""
+    try:
+        raw = np.fromfile(path, dtype=np.float32)
+    except OSError as err:
+        raise DataError(f"{path}: unreadable ({_one_line(err)})") from None
+    if raw.size == 0:
+        raise DataError(f"{path}: empty submap (no points)")
+    if raw.size % 4:
+        raise DataError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (float32 x, y, z, intensity)")
+    return raw.reshape(-1, 4)
+
+
+class _Images:
+    """PNG -> RGB float32 (H, W, 3) in [0, 1] at the model's size (checks the stored size)."""
+
+    def __init__(self, *, root: Path, stored_size: tuple[int, int], size: tuple[int, int]) -> None:
+        self.root = root
+        self.stored_size = stored_size
+        self.size = size
+
+    def load(self, rel: str) -> NDArray[np.float32]:
+        path = self.root / rel
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DataError(f"{path}: missing or not a readable image")
+        if bgr.shape[:2] != self.stored_size:
+            raise DataError(
+                f"{path}: image is {bgr.shape[0]}x{bgr.shape[1]}, dataset.yaml image_size says "
+                f"{self.stored_size[0]}x{self.stored_size[1]}"
+            )
+        h, w = self.size
+        if (h, w) != bgr.shape[:2]:
+            shrink = h < bgr.shape[0] or w < bgr.shape[1]
+            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+
+
+class _Submaps:
+    """Submap -> (neighbourhoods (G, k, 3), centres (G, 3)) for a given subsample seed, via the cache."""
+
+    def __init__(
+        self, *, root: Path, num_points: int, num_groups: int, group_size: int, cache: GroupCache | None
+    ) -> None:
+        self.root = root
+        self.num_points = num_points
+        self.num_groups = num_groups
+        self.group_size = group_size
+        self.cache = cache
+        self._warned: set[str] = set()  # files already reported as short (per process)
+
+    def groups(self, rel: str, *, subsample_seed: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        path = self.root / rel
+        rows = read_submap(path)
+        xyz = rows[:, :3]
+        shape = (self.num_groups, self.group_size)
+        key = None
+        if self.cache is not None:
+            key = self.cache.key(file=path, relative_name=rel, num_points=self.num_points,
+                                 num_groups=self.num_groups, group_size=self.group_size,
+                                 subsample_seed=subsample_seed)
+            cached = self.cache.load(key, shape=shape, num_rows=len(rows))
+            if cached is not None:
+                return gather_groups(xyz, cached)
+        finite = np.flatnonzero(np.isfinite(xyz).all(axis=1))
+        if finite.size == 0:
+            raise DataError(f"{path}: no finite point (all {len(rows)} rows contain NaN or inf)")
+        if finite.size < self.num_points and rel not in self._warned:
+            self._warned.add(rel)
+            # Files short by row count were reported in one summary by build_datasets; a file
+            # made short by its non-finite rows is reported here (once per file and process).
+            level = logging.DEBUG if len(rows) < self.num_points else logging.WARNING
+            log.log(level, "%s: %d finite points, fewer than data.num_points=%d; sampling with replacement",
+                    path, finite.size, self.num_points)
+        chosen = subsample_indices(candidates=finite, num_points=self.num_points, seed=subsample_seed)
+        local = group_indices(xyz[chosen], num_groups=self.num_groups, group_size=self.group_size)
+        indices = chosen[local].astype(np.int32)  # rows of the file, centre first
+        if self.cache is not None and key is not None:
+            self.cache.store(key, indices)
+        return gather_groups(xyz, indices)
+
+
+def _torch_rng() -> np.random.Generator:
+    """A numpy generator drawn from torch's RNG (seeded per DataLoader worker)."""
+    return np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item()))
+
+
+def _position(rec: FrameRecord, offset: float) -> torch.Tensor:
+    return torch.tensor([rec.east + offset, rec.north], dtype=torch.float64)
+
+
+# --------------------------------------------------------------------------- datasets
+
+
+class TrainPairs(Dataset):
+    """Every frame of the train sequences: its image with its own submap (augmented)."""
+
+    def __init__(
+        self,
+        *,
+        records: Sequence[FrameRecord],
+        images: _Images,
+        submaps: _Submaps,
+        seed: int,
+        color_jitter: float,
+        augment_yaw: bool,
+    ) -> None:
+        self.records = tuple(records)
+        self.images = images
+        self.submaps = submaps
+        self.seed = seed
+        self.color_jitter = color_jitter
+        self.augment_yaw = augment_yaw
+        self.positions = np.array([[r.east, r.north] for r in self.records], dtype=np.float64).reshape(-1, 2)
+        # [code] colour jitter (0.5, 0.5, 0.4, 0.3) and a small affine, applied together with p = color_jitter.
+        self._jitter = v2.Compose([
+            v2.ColorJitter(brightness=0.5, contrast=0.5, saturation=0.4, hue=0.3),
+            v2.RandomAffine(degrees=2.0, translate=(0.02, 0.02), scale=(0.95, 1.05)),
+        ])
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
+        rec = self.records[index]
+        rng = _torch_rng()
+        pool_index = int(rng.integers(TRAIN_SUBSAMPLE_POOL))
+        neighborhoods, centers = self.submaps.groups(
+            rec.submap, subsample_seed=derive_seed(self.seed, "train", rec.submap, pool_index)
+        )
+        image = self.images.load(rec.image)
+        if self.augment_yaw:
+            shift = int(rng.integers(image.shape[1]))
+            image = np.roll(image, shift, axis=1)
+            angle = yaw_for_roll(shift_columns=shift, width=image.shape[1])
+            neighborhoods = rotate_about_z(neighborhoods, angle=angle)
+            centers = rotate_about_z(centers, angle=angle)
+        chw = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+        if rng.random() < self.color_jitter:
+            chw = self._jitter(chw).clamp_(0.0, 1.0)
+        mean = torch.tensor(IMAGE_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGE_STD).view(3, 1, 1)
+        return {
+            "image": ((chw - mean) / std).float(),
+            "neighborhoods": torch.from_numpy(neighborhoods),
+            "centers": torch.from_numpy(centers),
+            "position": _position(rec, 0.0),
+            "index": index,
+        }
+
+
+class QueryImages(Dataset):
+    """Evaluation queries: images, no augmentation."""
+
+    def __init__(self, *, records: Sequence[FrameRecord], offsets: Sequence[float], images: _Images) -> None:
+        self.records = tuple(records)
+        self.offsets = tuple(offsets)
+        self.images = images
+        self.positions = _positions(self.records, self.offsets)
+        self.sequences = tuple(r.sequence for r in self.records)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
+        rec = self.records[index]
+        image = normalize_image(self.images.load(rec.image))
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+            "position": _position(rec, self.offsets[index]),
+            "index": index,
+        }
+
+
+class DatabaseSubmaps(Dataset):
+    """Evaluation database: grouped submaps from one fixed subsample per item."""
+
+    def __init__(
+        self, *, records: Sequence[FrameRecord], offsets: Sequence[float], submaps: _Submaps, seed: int
+    ) -> None:
+        self.records = tuple(records)
+        self.offsets = tuple(offsets)
+        self.submaps = submaps
+        self.seed = seed
+        self.positions = _positions(self.records, self.offsets)
+        self.sequences = tuple(r.sequence for r in self.records)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
+        rec = self.records[index]
+        neighborhoods, centers = self.submaps.groups(rec.submap, subsample_seed=derive_seed(self.seed, "eval", rec.submap))
+        return {
+            "neighborhoods": torch.from_numpy(neighborhoods),
+            "centers": torch.from_numpy(centers),
+            "position": _position(rec, self.offsets[index]),
+            "index": index,
+        }
+
+
+def _positions(records: Sequence[FrameRecord], offsets: Sequence[float]) -> NDArray[np.float64]:
+    return np.array([[r.east + o, r.north] for r, o in zip(records, offsets, strict=True)],
+                    dtype=np.float64).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class EvalSplit:
+    queries: Dataset  # items {"image": (3,H,W) float32, "position": (2,) float64, "index": int}
+    database: Dataset  # items {"neighborhoods": (G,k,3), "centers": (G,3), "position": (2,), "index": int}
+    name: str  # "val" / "test"
+    # Each sequence of the split on its own (positions not shifted); one entry when the split has one.
+    per_sequence: Mapping[str, EvalSplit] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Datasets:
+    train: Dataset  # items {"image", "neighborhoods", "centers", "position", "index"}
+    val: EvalSplit
+    test: EvalSplit
+
+
+# --------------------------------------------------------------------------- building
+
+
+def resolve_splits(*, dataset: PreparedDataset, data: DataConfig) -> dict[Split, tuple[str, ...]]:
+    """Sequence names per split: DataConfig's lists where given, else dataset.yaml's roles."""
+    out: dict[Split, tuple[str, ...]] = {}
+    for split in SPLITS:
+        override = getattr(data, f"{split}_sequences")
+        if override is None:
+            names = dataset.sequences_in(split)
+        else:
+            names = tuple(str(n) for n in override)
+            for n in names:
+                if n not in dataset.sequences:
+                    raise ConfigError(
+                        f"data.{split}_sequences: sequence {n!r} is not in {dataset.root / 'dataset.yaml'} "
+                        f"(has {', '.join(dataset.sequences)})"
+                    )
+        if not names:
+            raise ConfigError(
+                f"no {split} sequence: {dataset.root / 'dataset.yaml'} marks none as {split!r}; "
+                f"set data.{split}_sequences"
+            )
+        out[split] = names
+    for split in ("val", "test"):
+        leak = sorted(set(out["train"]) & set(out[split]))
+        if leak:
+            raise ConfigError(f"sequence(s) {', '.join(leak)} are in both the train and the {split} split")
+    both = sorted(set(out["val"]) & set(out["test"]))
+    if both:
+        log.warning("sequence(s) %s are in both val and test: the checkpoint is selected on the reported split",
+                    ", ".join(both))
+    return out
+
+
+def build_datasets(*, data: DataConfig, model: ModelConfig, seed: int) -> Datasets:
+    """The train / val / test Datasets of `data.path` for a model's image size and grouping."""
+    if data.num_points < model.point_tokens:
+        raise ConfigError(f"data.num_points={data.num_points} is smaller than model.point_tokens={model.point_tokens}")
+    if data.num_points < model.group_size:
+        raise ConfigError(f"data.num_points={data.num_points} is smaller than model.group_size={model.group_size}")
+    dataset = open_dataset(Path(data.path))
+    splits = resolve_splits(dataset=dataset, data=data)
+    h, w = dataset.image_size
+    if data.augment_yaw and w != 2 * h:
+        raise ConfigError(
+            f"data.augment_yaw=true needs equirectangular panoramas (W = 2H); {dataset.root / 'dataset.yaml'} "
+            f"has image_size {h}x{w}"
+        )
+    images = _Images(root=dataset.root, stored_size=dataset.image_size, size=tuple(model.image_size))
+    cache = GroupCache(directory=dataset.root / ".cache" / "groups") if data.cache else None
+    submaps = _Submaps(root=dataset.root, num_points=data.num_points, num_groups=model.point_tokens,
+                       group_size=model.group_size, cache=cache)
+    _report_short_submaps(dataset=dataset, sequences=[n for names in splits.values() for n in names],
+                          num_points=data.num_points)
+    train_records = [r for name in splits["train"] for r in dataset.sequences[name].frames]
+    train = TrainPairs(records=train_records, images=images, submaps=submaps, seed=seed,
+                       color_jitter=data.color_jitter, augment_yaw=data.augment_yaw)
+    evals = {
+        split: _eval_split(dataset=dataset, name=split, sequences=splits[split], images=images, submaps=submaps,
+                           seed=seed)
+        for split in ("val", "test")
+    }
+    log.info(
+        "dataset %s: train %d pairs (%s); val %d queries / %d database (%s); test %d / %d (%s)",
+        dataset.root, len(train), ", ".join(splits["train"]),
+        len(evals["val"].queries), len(evals["val"].database), ", ".join(splits["val"]),
+        len(evals["test"].queries), len(evals["test"].database), ", ".join(splits["test"]),
+    )
+    return Datasets(train=train, val=evals["val"], test=evals["test"])
+
+
+def _report_short_submaps(*, dataset: PreparedDataset, sequences: Sequence[str], num_points: int) -> None:
+    """One warning for all submaps with fewer rows than num_points (they are sampled with replacement)."""
+    records = {r.submap: r for name in sequences for r in dataset.sequences[name].frames}.values()
+    short = sorted((r for r in records if r.submap_rows < num_points), key=lambda r: r.submap_rows)
+    if short:
+        log.warning(
+            "%d of %d submaps have fewer than data.num_points=%d points (smallest: %s, %d); "
+            "they are sampled with replacement", len(short), len(records), num_points,
+            dataset.root / short[0].submap, short[0].submap_rows,
+        )
+
+
+def _eval_split(
+    *, dataset: PreparedDataset, name: str, sequences: Sequence[str], images: _Images, submaps: _Submaps, seed: int
+) -> EvalSplit:
+    def make(seq_names: Sequence[str], *, shifted: bool) -> EvalSplit:
+        queries: list[FrameRecord] = []
+        database: list[FrameRecord] = []
+        q_off: list[float] = []
+        d_off: list[float] = []
+        for i, seq in enumerate(seq_names):
+            offset = i * SEQUENCE_SEPARATION_M if shifted else 0.0
+            for r in dataset.sequences[seq].frames:
+                (queries if r.role == "query" else database).append(r)
+                (q_off if r.role == "query" else d_off).append(offset)
+        for role, items in (("query", queries), ("database", database)):
+            if not items:
+                raise DataError(f"{dataset.root / seq_names[0] / 'index.csv'}: {name} split has no {role} frame")
+        return EvalSplit(
+            queries=QueryImages(records=queries, offsets=q_off, images=images),
+            database=DatabaseSubmaps(records=database, offsets=d_off, submaps=submaps, seed=seed),
+            name=name,
+        )
+
+    per_sequence = {seq: make([seq], shifted=False) for seq in sequences}
+    if len(sequences) == 1:
+        only = per_sequence[sequences[0]]
+        return EvalSplit(queries=only.queries, database=only.database, name=name, per_sequence=per_sequence)
+    joint = make(sequences, shifted=True)
+    return EvalSplit(queries=joint.queries, database=joint.database, name=name, per_sequence=per_sequence)
