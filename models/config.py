@@ -43,10 +43,13 @@ class ModelConfig(_Strict):
 
     # --- saliency-guided aggregation ("Attn") ---
     saliency: bool = True
-    saliency_source: Literal["attention", "code_proxy"] = "attention"  # real last-block attention / [code]
-    saliency_heads: Literal["mean", "sum"] = "mean"  # reduction over heads
+    # Scores are the last block's attention: the CLS row with a class token, else the attention each
+    # token receives (column mean). "code_proxy" = the same scores detached (no gradient) [code];
+    # the released code's full behaviour is code_proxy + heads "sum" + weighting "sigmoid".
+    saliency_source: Literal["attention", "code_proxy"] = "attention"
+    saliency_heads: Literal["mean", "sum"] = "mean"  # reduction over heads (only sigmoid weighting tells them apart)
     saliency_weighting: Literal["normalized", "sigmoid"] = "normalized"  # mean-1 weights / [code] sigmoid
-    aggregate_cls: bool = False  # [code] keep the CLS token in the aggregated set
+    aggregate_cls: bool = False  # [code] keep the CLS token in the aggregated set (each tower that has one)
 
     # --- NetVLAD ---
     aggregator: Literal["netvlad", "loupe"] = "loupe"  # loupe = released-code variant (BN logits, gating)
@@ -62,6 +65,17 @@ class ModelConfig(_Strict):
             raise ValueError(f"image_dim={self.image_dim} must be divisible by image_heads={self.image_heads}")
         if self.point_dim % self.point_heads:
             raise ValueError(f"point_dim={self.point_dim} must be divisible by point_heads={self.point_heads}")
+        if self.image_tokenizer == "spherical" and self.patch_size & (self.patch_size - 1):
+            raise ValueError(
+                f"the spherical tokenizer halves the grid per stage: patch_size must be a power of 2, got {self.patch_size}"
+            )
+        if self.spherical_pool_grid is not None:
+            if self.image_tokenizer != "spherical":
+                raise ValueError("spherical_pool_grid needs image_tokenizer='spherical' (set it to null otherwise)")
+            gh, gw = h // self.patch_size, w // self.patch_size
+            ph, pw = self.spherical_pool_grid
+            if not (1 <= ph <= gh and 1 <= pw <= gw):
+                raise ValueError(f"spherical_pool_grid {self.spherical_pool_grid} must fit in the token grid ({gh}, {gw})")
         if self.image_trainable_blocks > self.image_depth:
             raise ValueError(
                 f"image_trainable_blocks={self.image_trainable_blocks} exceeds image_depth={self.image_depth}"

@@ -7,6 +7,8 @@ from typing import Annotated
 import click
 import typer
 
+from rich.markup import escape
+
 from orchestrator.log import console, setup_logging
 
 CLICK_USAGE_ERRORS = (click.exceptions.UsageError,)
@@ -28,4 +30,4 @@ def global_options(
 
 def print_error(message: str) -> None:
     # One line, no traceback: the message itself names the file, key or value at fault.
-    console.print(f"[bold red]error:[/] {message}", markup=True, highlight=False, soft_wrap=True)
+    console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)

@@ -1,0 +1,244 @@
+"""Image tower: a timm ViT over the panorama with a patch or spherical-CNN tokenizer.
+
+The module layout (patch_embed, cls_token, pos_embed, blocks, norm) is timm's
+`VisionTransformer`, so a timm ViT state dict loads key for key (`load_timm_state_dict`).
+The last block can also hand back its attention for saliency-guided aggregation; every other
+block runs timm's attention on `F.scaled_dot_product_attention`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Literal
+
+import torch
+from timm.layers import PatchEmbed, resample_abs_pos_embed, trunc_normal_
+from timm.models.vision_transformer import Block
+from torch import Tensor, nn
+
+from models.spherical import SphericalStem
+
+log = logging.getLogger(__name__)
+
+# What the last block hands back for saliency: nothing, its attention (with gradient) or the
+# same attention detached ([code]: the released code computes its proxy without gradient).
+ScoreMode = Literal["none", "attention", "detached"]
+
+
+class CheckpointError(ValueError):
+    """A pretrained checkpoint that is missing, unreadable or does not fit the model (one line)."""
+
+
+@dataclass
+class TowerFeatures:
+    tokens: Tensor  # (B, T, D) final-norm tokens; the class token first when has_cls
+    scores: Tensor | None  # (B, heads, T) last-block attention per token (None unless asked for)
+    has_cls: bool
+    grid: tuple[int, int] | None  # (h, w) token grid of an image tower
+
+
+def make_block(*, dim: int, heads: int, mlp_ratio: float, qkv_bias: bool, norm_eps: float) -> Block:
+    block = Block(
+        dim=dim,
+        num_heads=heads,
+        mlp_ratio=mlp_ratio,
+        qkv_bias=qkv_bias,
+        norm_layer=partial(nn.LayerNorm, eps=norm_eps),
+    )
+    # timm picks fused attention from an environment variable; we want SDPA regardless.
+    block.attn.fused_attn = True
+    return block
+
+
+def block_with_attention(block: Block, x: Tensor, *, has_cls: bool, detach: bool) -> tuple[Tensor, Tensor]:
+    """One timm `Block` with explicit softmax(QK^T / sqrt(d)) attention, also returning per-token scores.
+
+    Scores (B, heads, N): with a class token, the CLS row (how much CLS attends to each token);
+    without one, the column mean (the attention each token receives, averaged over queries).
+    """
+    attn_mod = block.attn
+    h = block.norm1(x)
+    b, n, c = h.shape
+    qkv = attn_mod.qkv(h).reshape(b, n, 3, attn_mod.num_heads, attn_mod.head_dim).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv.unbind(0)  # (B, heads, N, d)
+    q, k = attn_mod.q_norm(q), attn_mod.k_norm(k)
+    attn = torch.softmax((q * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)  # (B, heads, N, N)
+    src = attn.detach() if detach else attn
+    scores = src[:, :, 0, :] if has_cls else src.mean(dim=2)
+    out = attn_mod.attn_drop(attn) @ v  # (B, heads, N, d)
+    out = out.transpose(1, 2).reshape(b, n, attn_mod.attn_dim)
+    out = attn_mod.proj_drop(attn_mod.proj(attn_mod.norm(out)))
+    x = x + block.drop_path1(block.ls1(out))
+    x = x + block.drop_path2(block.ls2(block.mlp(block.norm2(x))))
+    return x, scores
+
+
+def run_blocks(
+    blocks: Sequence[Block], x: Tensor, *, pos: Tensor | None, scores: ScoreMode, has_cls: bool
+) -> tuple[Tensor, Tensor | None]:
+    """Run the blocks (adding `pos` before each one when given); the last one yields scores if asked."""
+    out_scores = None
+    last = len(blocks) - 1
+    for i, block in enumerate(blocks):
+        if pos is not None:
+            x = x + pos
+        if i == last and scores != "none":
+            x, out_scores = block_with_attention(block, x, has_cls=has_cls, detach=scores == "detached")
+        else:
+            x = block(x)
+    return x, out_scores
+
+
+def init_transformer_weights(module: nn.Module) -> None:
+    # timm's ViT init: truncated normal linears with zero bias, unit LayerNorms.
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            trunc_normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
+class ImageTower(nn.Module):
+    def __init__(
+        self,
+        *,
+        image_size: tuple[int, int],
+        tokenizer: Literal["patch", "spherical"],
+        patch_size: int,
+        dim: int,
+        depth: int,
+        heads: int,
+        mlp_ratio: float,
+        trainable_blocks: int,
+        pool_grid: tuple[int, int] | None,
+    ) -> None:
+        super().__init__()
+        if not 0 <= trainable_blocks <= depth:
+            raise ValueError(f"trainable_blocks must be in [0, depth={depth}], got {trainable_blocks=}")
+        self.tokenizer = tokenizer
+        self.dim = dim
+        if tokenizer == "patch":
+            if pool_grid is not None:
+                raise ValueError("pool_grid applies to the spherical tokenizer only")
+            self.patch_embed = PatchEmbed(img_size=image_size, patch_size=patch_size, in_chans=3, embed_dim=dim)
+            self.grid_size: tuple[int, int] = tuple(self.patch_embed.grid_size)
+        else:
+            self.stem = SphericalStem(image_size=image_size, patch_size=patch_size, dim=dim, pool_grid=pool_grid)
+            self.grid_size = self.stem.grid_size
+        num_tokens = self.grid_size[0] * self.grid_size[1]
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, num_tokens + 1, dim))  # CLS position first
+        self.blocks = nn.ModuleList(
+            make_block(dim=dim, heads=heads, mlp_ratio=mlp_ratio, qkv_bias=True, norm_eps=1e-6) for _ in range(depth)
+        )
+        self.norm = nn.LayerNorm(dim, eps=1e-6)
+        init_transformer_weights(self)
+        trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        # [paper, code] only the last k blocks train; the tokenizer, positions, CLS and the final
+        # norm stay trainable, so gradients still flow through the frozen blocks.
+        for block in self.blocks[: depth - trainable_blocks]:
+            block.requires_grad_(False)
+
+    def forward(self, image: Tensor, *, scores: ScoreMode = "none") -> TowerFeatures:
+        tokens = self.patch_embed(image) if self.tokenizer == "patch" else self.stem(image)  # (B, h*w, D)
+        x = torch.cat([self.cls_token.expand(tokens.shape[0], -1, -1), tokens], dim=1) + self.pos_embed
+        x, s = run_blocks(self.blocks, x, pos=None, scores=scores, has_cls=True)
+        return TowerFeatures(tokens=self.norm(x), scores=s, has_cls=True, grid=self.grid_size)
+
+    def load_timm_state_dict(self, state: Mapping[str, Tensor], *, source: str) -> dict[str, list[str]]:
+        """Copy a timm ViT state dict in, strictly: every key must fit except the ones we drop on purpose.
+
+        Dropped: the classifier (`head.*`) and, with the spherical tokenizer, the patch embedding
+        (the stem starts from random weights [code]). The position table is resampled to the
+        token grid (bicubic, antialiased, CLS position kept). Returns {"dropped": [...],
+        "fresh": [...]} (fresh = our keys the checkpoint cannot provide, e.g. the stem).
+        """
+        own = self.state_dict()
+        drop_prefixes = ("head.",) + (("patch_embed.",) if self.tokenizer == "spherical" else ())
+        fresh_prefixes = ("stem.",) if self.tokenizer == "spherical" else ()
+        dropped = sorted(k for k in state if k.startswith(drop_prefixes))
+        fresh = sorted(k for k in own if k.startswith(fresh_prefixes))
+        # Listed in model / file order: the first names then read like the top of the model.
+        unexpected = [k for k in state if k not in own and k not in dropped]
+        missing = [k for k in own if k not in state and k not in fresh]
+        if unexpected or missing:
+            parts = []
+            if missing:
+                parts.append(f"missing keys: {_names(missing)}")
+            if unexpected:
+                parts.append(f"unexpected keys: {_names(unexpected)}")
+            raise CheckpointError(f"{source}: does not fit the image tower (a timm ViT state dict): {'; '.join(parts)}")
+        new: dict[str, Tensor] = {k: own[k] for k in fresh}
+        wrong: list[str] = []
+        for key, target in own.items():
+            if key in fresh:
+                continue
+            value = state[key]
+            if key == "pos_embed":
+                value = self._resample_pos_embed(value, source=source)
+            if tuple(value.shape) != tuple(target.shape):
+                wrong.append(f"{key} {tuple(value.shape)} vs model {tuple(target.shape)}")
+                continue
+            new[key] = value.to(dtype=target.dtype)
+        if wrong:
+            raise CheckpointError(f"{source}: wrong shapes: {_names(wrong)}")
+        self.load_state_dict(new, strict=True)
+        if dropped:
+            log.info("pretrained %s: dropped %d keys on purpose: %s", source, len(dropped), ", ".join(dropped))
+        if fresh:
+            log.info("pretrained %s: %d keys start from random init: %s", source, len(fresh), ", ".join(fresh))
+        return {"dropped": dropped, "fresh": fresh}
+
+    def _resample_pos_embed(self, value: Tensor, *, source: str) -> Tensor:
+        if value.ndim != 3 or value.shape[0] != 1 or value.shape[2] != self.dim:
+            raise CheckpointError(
+                f"{source}: pos_embed has shape {tuple(value.shape)}, expected (1, 1 + h*w, {self.dim})"
+            )
+        old = value.shape[1] - 1
+        side = math.isqrt(old)
+        if side * side != old:
+            raise CheckpointError(f"{source}: pos_embed has {old} grid positions, not a square grid")
+        if (side, side) == self.grid_size:
+            return value
+        return resample_abs_pos_embed(
+            value.float(), new_size=list(self.grid_size), old_size=[side, side], num_prefix_tokens=1,
+            interpolation="bicubic", antialias=True,
+        )
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
+    """A state dict from a file (a plain state dict, or a dict holding one under "state_dict"/"model")."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"pretrained checkpoint {p}: file not found")
+    try:
+        obj = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # any load failure means "not a checkpoint" to the user
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise CheckpointError(f"pretrained checkpoint {p}: not a torch checkpoint ({first[:160]})") from None
+    if isinstance(obj, Mapping):
+        for key in ("state_dict", "model"):
+            if isinstance(obj.get(key), Mapping):
+                obj = obj[key]
+                break
+    if not isinstance(obj, Mapping):
+        raise CheckpointError(f"pretrained checkpoint {p}: expected a state dict, got {type(obj).__name__}")
+    not_tensors = sorted(str(k) for k, v in obj.items() if not isinstance(k, str) or not isinstance(v, Tensor))
+    if not_tensors:
+        raise CheckpointError(f"pretrained checkpoint {p}: entries that are not tensors: {_names(not_tensors)}")
+    return dict(obj)
+
+
+def _names(keys: Sequence[str], limit: int = 6) -> str:
+    # No square brackets: the CLI prints messages through rich, which would read them as markup.
+    shown = ", ".join(keys[:limit])
+    return f"{shown}{f', ... (+{len(keys) - limit} more)' if len(keys) > limit else ''}"
