@@ -55,7 +55,7 @@ class TrainConfig(_Strict):
     min_lr: float = Field(1e-7, ge=0)
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 where it was measured faster
     seed: int = 0
-    max_minutes: float | None = Field(None, gt=0)  # wall-clock budget; stops after the running epoch
+    max_minutes: float | None = Field(None, gt=0)  # wall-clock budget: no epoch starts that would end past it
     log_every: int = Field(10, ge=1)  # optimiser steps between step-metric batches
 
 

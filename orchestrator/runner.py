@@ -1,0 +1,251 @@
+"""One tracked run: config -> datasets -> train -> evaluate -> MLflow (the Run API of the contracts).
+
+`execute_run` is what `i2ploc train`, studies and tuning all call. It owns the MLflow run's
+life cycle: creation (or reopening when `run_dir/last.pt` names a run), provenance, the final
+metrics and artifacts, and the terminal status:
+FINISHED; FAILED with the error as a tag (NaN loss, any exception); KILLED on Ctrl-C (the
+KeyboardInterrupt is re-raised afterwards so that a study loop stops too); or the status a
+StopRun from the epoch callback asks for, with its reason as a tag.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator import tracking
+from orchestrator.config import RunConfig, config_hash, config_to_yaml, flatten_config
+from orchestrator.data.datasets import build_datasets
+from orchestrator.errors import StopRun, UserError
+from orchestrator.evaluate import EvalResult, recall_at
+from orchestrator.train import (
+    TrainingDiverged,
+    evaluate_model,
+    load_checkpoint,
+    read_run_id,
+    resolve_precision,
+    train,
+)
+
+log = logging.getLogger(__name__)
+
+RUN_DIR_TAG = "i2ploc.run_dir"
+BEST_CHECKPOINT_ARTIFACT = "checkpoints/best.pt"
+EVALUATED_RUN_TAG = "i2ploc.evaluated_run"  # on an evaluation run: the training run it evaluated
+
+
+@dataclass
+class RunOutcome:
+    run_id: str  # MLflow run id
+    status: str  # "FINISHED" | "FAILED" | "KILLED"
+    metrics: dict[str, float]  # final: "val/recall@1", ..., "test/recall@1", "test/max_f1", ...
+    error: str | None
+    duration_s: float
+
+
+def execute_run(
+    cfg: RunConfig,
+    *,
+    run_dir: Path,
+    experiment: str,
+    run_name: str,
+    tags: Mapping[str, str] | None = None,
+    parent_run_id: str | None = None,
+    epoch_callback: Callable[[int, Mapping[str, float]], None] | None = None,
+    quiet: bool = True,
+    tracking_enabled: bool = True,
+    device: str | None = None,
+) -> RunOutcome:
+    """Train and evaluate one run inside one MLflow run; resumes from run_dir/last.pt when present.
+
+    `tracking_enabled=False` runs the same loop with a null tracker (the overhead benchmark).
+    User errors in the data or config (DataError, ConfigError) are raised before any run is created.
+    """
+    t0 = time.monotonic()
+    run_dir = Path(run_dir)
+    datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
+    tracker = _open_tracker(cfg, run_dir=run_dir, experiment=experiment, run_name=run_name, tags=tags,
+                            parent_run_id=parent_run_id, enabled=tracking_enabled, device=device)
+    try:
+        result = train(cfg, datasets=datasets, run_dir=run_dir, tracker=tracker, epoch_callback=epoch_callback,
+                       quiet=quiet, device=device)
+        # Per-epoch "val/..." stays the history; the selected checkpoint's values go under "best/".
+        tracker.log_metrics({(f"best/{k}" if k.startswith("val/") else k): v for k, v in result.metrics.items()},
+                            step=result.epochs_done)
+        if result.stop_reason:
+            tracker.set_tags({tracking.STOP_REASON_TAG: result.stop_reason})
+        if result.test is not None:
+            log_eval_artifacts(tracker, result.test, split="test", recall_ns=cfg.eval.recall_at,
+                                no_positive=cfg.eval.no_positive)
+        tracker.log_artifact(run_dir / "best.pt", artifact_path="checkpoints")
+        tracker.terminate(status="FINISHED")
+        return RunOutcome(run_id=tracker.run_id, status="FINISHED", metrics=result.metrics, error=None,
+                          duration_s=time.monotonic() - t0)
+    except StopRun as stop:
+        tracker.set_tags({tracking.STOP_REASON_TAG: stop.reason})
+        tracker.terminate(status=stop.status)
+        return RunOutcome(run_id=tracker.run_id, status=stop.status, metrics={}, error=None,
+                          duration_s=time.monotonic() - t0)
+    except KeyboardInterrupt:
+        tracker.terminate(status="KILLED", error="interrupted (Ctrl-C)")
+        raise
+    except TrainingDiverged as err:
+        log.error("run %s failed: %s", run_name, err)
+        tracker.terminate(status="FAILED", error=str(err))
+        return RunOutcome(run_id=tracker.run_id, status="FAILED", metrics={}, error=str(err),
+                          duration_s=time.monotonic() - t0)
+    except Exception as err:  # a bug or an environment problem: keep the traceback in the log and the tag
+        log.exception("run %s failed", run_name)
+        message = f"{type(err).__name__}: {err}"
+        tracker.terminate(status="FAILED", error=message + "\n" + traceback.format_exc(limit=8))
+        return RunOutcome(run_id=tracker.run_id, status="FAILED", metrics={}, error=message,
+                          duration_s=time.monotonic() - t0)
+
+
+def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: str,
+                  tags: Mapping[str, str] | None, parent_run_id: str | None, enabled: bool,
+                  device: str | None) -> tracking.RunTracker:
+    if not enabled:
+        return tracking.NullTracker()
+    previous = read_run_id(run_dir)
+    if previous and tracking.get_run(previous) is not None:
+        log.info("continuing MLflow run %s", previous)
+        return tracking.reopen_run(run_id=previous)
+    import torch  # the device name for provenance; torch is loaded by train anyway
+
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    precision = resolve_precision(cfg.train.precision, device=torch.device(dev))
+    all_tags = {"i2ploc.config_hash": config_hash(cfg), "i2ploc.preset": cfg.preset, RUN_DIR_TAG: str(run_dir.resolve()),
+                "i2ploc.kind": "train", **(tags or {})}
+    tracker = tracking.start_run(experiment=experiment, run_name=run_name, tags=all_tags, parent_run_id=parent_run_id)
+    name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
+    tracking.log_provenance(tracker, params=flatten_config(cfg), config_yaml=config_to_yaml(cfg),
+                            config_hash=config_hash(cfg), device=f"{dev} ({name}, {precision})")
+    return tracker
+
+
+def log_eval_artifacts(tracker: tracking.RunTracker, result: EvalResult, *, split: str,
+                      recall_ns: tuple[int, ...], no_positive: str) -> None:
+    """Per-query CSVs (both directions), the PR curve and the recall@N curve of the 2D->3D direction."""
+    from orchestrator import plots  # matplotlib only where figures are made
+
+    tracking.log_file_text(tracker, text=result.image_to_points.records.to_csv(), name=f"{split}_queries_2d3d.csv")
+    tracking.log_file_text(tracker, text=result.points_to_image.records.to_csv(), name=f"{split}_queries_3d2d.csv")
+    pr = result.image_to_points.pr
+    if len(pr.thresholds):
+        fig = plots.pr_curve_figure(precision=pr.precision[1:], recall=pr.recall[1:], thresholds=pr.thresholds,
+                                    average_precision=result.image_to_points.metrics["ap"],
+                                    title=f"{split}: precision-recall at top-1 (2D->3D)")
+        tracker.log_figure(fig, artifact_file=f"plots/{split}_pr_curve.png")
+    ranks = result.image_to_points.records.first_positive_rank
+    ns = np.arange(1, max(max(recall_ns), 25) + 1)
+    curve = recall_at(first_positive_rank=ranks, ns=ns.tolist(), no_positive=no_positive)
+    rec = np.array([curve[int(n)] for n in ns])
+    if np.isfinite(rec).all():
+        fig = plots.recall_curve_figure(ns=ns, recall=rec, title=f"{split}: Recall@N (2D->3D)")
+        tracker.log_figure(fig, artifact_file=f"plots/{split}_recall_at_n.png")
+
+
+# ---------------------------------------------------------------- `i2ploc train --resume`, `i2ploc eval`
+
+
+@dataclass(frozen=True)
+class ResumeTarget:
+    cfg: RunConfig
+    run_dir: Path
+    experiment: str
+    run_name: str
+
+
+def resume_target(run_id: str) -> ResumeTarget:
+    """Where and how to continue an MLflow training run: its run folder and the config in last.pt."""
+    info = tracking.get_run(run_id)
+    if info is None:
+        raise UserError(f"--resume {run_id}: no such run in the tracking store {tracking.tracking_uri()}")
+    run_dir = info.tags.get(RUN_DIR_TAG)
+    if not run_dir or not (Path(run_dir) / "last.pt").is_file():
+        raise UserError(f"--resume {run_id}: its checkpoint {Path(run_dir or '?') / 'last.pt'} does not exist")
+    ckpt = load_checkpoint(Path(run_dir) / "last.pt")
+    cfg = RunConfig.model_validate(ckpt["config"])
+    return ResumeTarget(cfg=cfg, run_dir=Path(run_dir), experiment=tracking.experiment_name(info.experiment_id),
+                        run_name=info.run_name)
+
+
+@dataclass(frozen=True)
+class EvalOutcome:
+    run_id: str  # the evaluation run
+    metrics: dict[str, float]  # "<split>/recall@1", ...
+    checkpoint: Path
+    train_run_id: str | None
+
+
+def evaluate_checkpoint(
+    *, checkpoint: Path | None = None, train_run_id: str | None = None, data: str | None = None,
+    split: str = "test", device: str | None = None, work_dir: Path | None = None,
+) -> EvalOutcome:
+    """Evaluate a best/last checkpoint on a split and log it as an evaluation run.
+
+    The evaluation run goes to the training run's experiment (or "eval") with the tag
+    `i2ploc.evaluated_run` = the training run's id, so the two stay linked.
+    """
+    import torch
+
+    from models.i2ploc import build_model
+
+    if (checkpoint is None) == (train_run_id is None):
+        raise UserError("give exactly one of --run-id and --checkpoint")
+    if split not in ("val", "test"):
+        raise UserError(f"--split {split!r}: choose val or test")
+    experiment = "eval"
+    if train_run_id is not None:
+        info = tracking.get_run(train_run_id)
+        if info is None:
+            raise UserError(f"--run-id {train_run_id}: no such run in the tracking store {tracking.tracking_uri()}")
+        experiment = tracking.experiment_name(info.experiment_id)
+        local = Path(info.tags.get(RUN_DIR_TAG, "")) / "best.pt"
+        if info.tags.get(RUN_DIR_TAG) and local.is_file():
+            checkpoint = local
+        elif "checkpoints" in tracking.list_artifacts(train_run_id):
+            dst = work_dir or Path(tempfile.mkdtemp(prefix="i2ploc-eval-"))
+            checkpoint = tracking.download_artifact(train_run_id, BEST_CHECKPOINT_ARTIFACT, dst=dst)
+        else:
+            raise UserError(f"--run-id {train_run_id}: the run has no best checkpoint (not at {local}, no artifact)")
+    assert checkpoint is not None
+    if not Path(checkpoint).is_file():
+        raise UserError(f"--checkpoint {checkpoint}: no such file")
+    try:
+        ckpt = load_checkpoint(Path(checkpoint))
+    except Exception as err:  # a wrong file: pickle / zip / format errors
+        raise UserError(f"--checkpoint {checkpoint}: not an i2ploc checkpoint ({type(err).__name__})") from None
+    cfg = RunConfig.model_validate(ckpt["config"])
+    if data is not None:
+        cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": data})})
+    train_run_id = train_run_id or ckpt.get("mlflow_run_id") or None
+    datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    precision = resolve_precision(cfg.train.precision, device=dev)
+    model = build_model(cfg.model).to(dev)
+    model.load_state_dict(ckpt["model"])
+    result = evaluate_model(model=model, split=getattr(datasets, split), cfg=cfg, device=dev, precision=precision)
+    metrics = {f"{split}/{k}": float(v) for k, v in result.metrics.items()}
+    tags = {"i2ploc.kind": "eval", "i2ploc.checkpoint": str(Path(checkpoint).resolve()), "i2ploc.split": split,
+            "i2ploc.config_hash": config_hash(cfg), "i2ploc.data": cfg.data.path}
+    if train_run_id:
+        tags[EVALUATED_RUN_TAG] = train_run_id
+    tracker = tracking.start_run(experiment=experiment, run_name=f"eval-{split}-{Path(checkpoint).stem}", tags=tags)
+    try:
+        tracker.log_params({"checkpoint_epoch": ckpt.get("epoch"), "data.path": cfg.data.path, "split": split})
+        tracker.log_metrics(metrics, step=int(ckpt.get("epoch", 0)))
+        log_eval_artifacts(tracker, result, split=split, recall_ns=cfg.eval.recall_at, no_positive=cfg.eval.no_positive)
+    except BaseException as err:
+        tracker.terminate(status="FAILED", error=f"{type(err).__name__}: {err}")
+        raise
+    tracker.terminate(status="FINISHED")
+    return EvalOutcome(run_id=tracker.run_id, metrics=metrics, checkpoint=Path(checkpoint), train_run_id=train_run_id)

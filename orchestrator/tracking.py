@@ -1,0 +1,375 @@
+"""The thin MLflow layer: the only module that imports mlflow.
+
+Store: `MLFLOW_TRACKING_URI` when set (e.g. a shared `mlflow server`), else the embedded
+`sqlite:///mlruns/mlflow.db` with artifacts under `mlruns/artifacts` (MLflow 3 refuses the old
+file store). Hierarchy: experiment = study (or a plain `train` experiment), parent run = study
+launch / tune session, child run = one training run (tag `mlflow.parentRunId`).
+
+Step metrics are buffered and written with one `MlflowClient.log_batch` call per flush: a single
+`log_metric` costs about 10 ms on SQLite, which at a step every ~50 ms would be a 20% overhead.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import subprocess
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Protocol
+
+from mlflow import MlflowClient
+from mlflow.entities import Metric, Param, RunTag
+from mlflow.exceptions import MlflowException
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
+PARENT_TAG = "mlflow.parentRunId"
+ERROR_TAG = "i2ploc.error"
+STOP_REASON_TAG = "i2ploc.stop_reason"
+STATUSES = ("FINISHED", "FAILED", "KILLED")
+
+# MLflow's limits per log_batch request.
+_MAX_METRICS, _MAX_PARAMS, _MAX_TAGS = 1000, 100, 100
+_MAX_TAG_VALUE = 8000
+_PACKAGES = ("torch", "timm", "numpy", "mlflow", "optuna", "i2ploc")
+
+_clients: dict[str, MlflowClient] = {}
+
+# MLflow metric names may not contain "@"; our keys ("val/recall@1") are stored as "val/recall_at_1"
+# and decoded again by every reader here (get_run, metric_history).
+_AT, _AT_STORED = "@", "_at_"
+
+
+def mlflow_key(key: str) -> str:
+    """The name a metric key is stored under in MLflow (for search_runs filters and the UI)."""
+    return key.replace(_AT, _AT_STORED)
+
+
+def metric_key(stored: str) -> str:
+    """Inverse of mlflow_key."""
+    return stored.replace(_AT_STORED, _AT)
+
+
+def tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+
+
+def client(uri: str | None = None) -> MlflowClient:
+    """One client per store (the SQLite schema check on first use takes a second or two)."""
+    uri = uri or tracking_uri()
+    if uri not in _clients:
+        db = _sqlite_path(uri)
+        if db is not None:
+            db.parent.mkdir(parents=True, exist_ok=True)
+        _clients[uri] = MlflowClient(tracking_uri=uri)
+    return _clients[uri]
+
+
+def _sqlite_path(uri: str) -> Path | None:
+    prefix = "sqlite:///"
+    return Path(uri[len(prefix):]) if uri.startswith(prefix) else None
+
+
+def _artifact_location(uri: str, experiment: str) -> str | None:
+    """Artifacts beside a local SQLite store (`<db dir>/artifacts/<experiment>`); a server decides itself."""
+    db = _sqlite_path(uri)
+    if db is None:
+        return None
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in experiment)
+    return (db.parent.resolve() / "artifacts" / safe).as_uri()
+
+
+def experiment_id(name: str, *, uri: str | None = None) -> str:
+    """The experiment's id, created on first use (safe when two workers race to create it)."""
+    uri = uri or tracking_uri()
+    c = client(uri)
+    exp = c.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return c.create_experiment(name, artifact_location=_artifact_location(uri, name))
+    except MlflowException:
+        exp = c.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def experiment_name(experiment_id: str, *, uri: str | None = None) -> str:
+    return client(uri).get_experiment(experiment_id).name
+
+
+class RunTracker(Protocol):
+    run_id: str
+
+    def log_params(self, params: Mapping[str, Any]) -> None: ...
+    def set_tags(self, tags: Mapping[str, Any]) -> None: ...
+    def log_metrics(self, metrics: Mapping[str, float], *, step: int) -> None: ...
+    def flush(self) -> None: ...
+    def log_artifact(self, path: Path, *, artifact_path: str | None = None) -> None: ...
+    def log_text(self, text: str, *, artifact_file: str) -> None: ...
+    def log_figure(self, figure: Any, *, artifact_file: str) -> None: ...
+    def terminate(self, *, status: str, error: str | None = None) -> None: ...
+
+
+class Tracker:
+    """One MLflow run. Metrics are buffered until `flush` (or until the buffer is full)."""
+
+    def __init__(self, *, run_id: str, uri: str | None = None, flush_seconds: float = 30.0) -> None:
+        self.run_id = run_id
+        self.uri = uri or tracking_uri()
+        self._client = client(self.uri)
+        self._buffer: list[Metric] = []
+        self._flush_seconds = flush_seconds
+        self._last_flush = time.monotonic()
+        self.batches_written = 0  # observable by tests and the overhead benchmark
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        items = [Param(str(k), _clip(str(v), 6000)) for k, v in params.items()]
+        for i in range(0, len(items), _MAX_PARAMS):
+            self._client.log_batch(self.run_id, params=items[i:i + _MAX_PARAMS], synchronous=True)
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        items = [RunTag(str(k), _clip(str(v), _MAX_TAG_VALUE)) for k, v in tags.items()]
+        for i in range(0, len(items), _MAX_TAGS):
+            self._client.log_batch(self.run_id, tags=items[i:i + _MAX_TAGS], synchronous=True)
+
+    def log_metrics(self, metrics: Mapping[str, float], *, step: int) -> None:
+        now = int(time.time() * 1000)
+        self._buffer.extend(Metric(mlflow_key(k), float(v), now, int(step)) for k, v in metrics.items())
+        if len(self._buffer) >= _MAX_METRICS or time.monotonic() - self._last_flush > self._flush_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        while self._buffer:
+            chunk, self._buffer = self._buffer[:_MAX_METRICS], self._buffer[_MAX_METRICS:]
+            self._client.log_batch(self.run_id, metrics=chunk, synchronous=True)
+            self.batches_written += 1
+        self._last_flush = time.monotonic()
+
+    def log_artifact(self, path: Path, *, artifact_path: str | None = None) -> None:
+        self._client.log_artifact(self.run_id, str(path), artifact_path=artifact_path)
+
+    def log_text(self, text: str, *, artifact_file: str) -> None:
+        self._client.log_text(self.run_id, text, artifact_file)
+
+    def log_figure(self, figure: Any, *, artifact_file: str) -> None:
+        self._client.log_figure(self.run_id, figure, artifact_file)
+
+    def terminate(self, *, status: str, error: str | None = None) -> None:
+        if status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}, got {status=}")
+        try:
+            self.flush()
+        finally:
+            if error:
+                self._client.set_tag(self.run_id, ERROR_TAG, _clip(error, _MAX_TAG_VALUE))
+            self._client.set_terminated(self.run_id, status=status)
+
+
+class NullTracker:
+    """Tracking off (the overhead benchmark, dry runs): same interface, writes nothing."""
+
+    def __init__(self, run_id: str = "untracked") -> None:
+        self.run_id = run_id
+        self.batches_written = 0
+
+    def log_params(self, params: Mapping[str, Any]) -> None: ...
+    def set_tags(self, tags: Mapping[str, Any]) -> None: ...
+    def log_metrics(self, metrics: Mapping[str, float], *, step: int) -> None: ...
+    def flush(self) -> None: ...
+    def log_artifact(self, path: Path, *, artifact_path: str | None = None) -> None: ...
+    def log_text(self, text: str, *, artifact_file: str) -> None: ...
+    def log_figure(self, figure: Any, *, artifact_file: str) -> None: ...
+    def terminate(self, *, status: str, error: str | None = None) -> None: ...
+
+
+def start_run(
+    *,
+    experiment: str,
+    run_name: str,
+    tags: Mapping[str, str] | None = None,
+    parent_run_id: str | None = None,
+    uri: str | None = None,
+) -> Tracker:
+    """Create a run (a child of `parent_run_id` when given) and return its tracker."""
+    uri = uri or tracking_uri()
+    all_tags = {k: str(v) for k, v in (tags or {}).items()}
+    if parent_run_id:
+        all_tags[PARENT_TAG] = parent_run_id
+    run = client(uri).create_run(experiment_id(experiment, uri=uri), tags=all_tags, run_name=run_name)
+    return Tracker(run_id=run.info.run_id, uri=uri)
+
+
+def reopen_run(*, run_id: str, uri: str | None = None) -> Tracker:
+    """Continue an existing run (resume after a crash or Ctrl-C): status back to RUNNING."""
+    uri = uri or tracking_uri()
+    c = client(uri)
+    run = c.get_run(run_id)  # raises when the run does not exist
+    c.update_run(run_id, status="RUNNING")
+    if ERROR_TAG in run.data.tags:  # the error of the interrupted attempt no longer describes the run
+        c.delete_tag(run_id, ERROR_TAG)
+    return Tracker(run_id=run_id, uri=uri)
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    run_id: str
+    experiment_id: str
+    status: str
+    run_name: str
+    tags: dict[str, str]
+    params: dict[str, str]
+    metrics: dict[str, float]  # latest value per key
+    artifact_uri: str
+
+
+def get_run(run_id: str, *, uri: str | None = None) -> RunInfo | None:
+    """The run's summary, or None when the store has no such run."""
+    try:
+        run = client(uri).get_run(run_id)
+    except MlflowException:
+        return None
+    return RunInfo(run_id=run.info.run_id, experiment_id=run.info.experiment_id, status=run.info.status,
+                   run_name=run.info.run_name, tags=dict(run.data.tags), params=dict(run.data.params),
+                   metrics={metric_key(k): v for k, v in run.data.metrics.items()}, artifact_uri=run.info.artifact_uri)
+
+
+def metric_history(run_id: str, key: str, *, uri: str | None = None) -> list[tuple[int, float]]:
+    """[(step, value), ...] in step order."""
+    hist = client(uri).get_metric_history(run_id, mlflow_key(key))
+    return sorted((m.step, m.value) for m in hist)
+
+
+def download_artifact(run_id: str, path: str, *, dst: Path, uri: str | None = None) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    return Path(client(uri).download_artifacts(run_id, path, dst_path=str(dst)))
+
+
+def list_artifacts(run_id: str, path: str | None = None, *, uri: str | None = None) -> list[str]:
+    return [f.path for f in client(uri).list_artifacts(run_id, path)]
+
+
+# ---------------------------------------------------------------- provenance
+
+
+def git_state(repo: Path) -> tuple[str | None, bool, str]:
+    """(commit or None outside a git checkout, tree dirty?, `git diff HEAD` text)."""
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=30)
+
+    try:
+        head = git("rev-parse", "HEAD")
+    except (OSError, subprocess.TimeoutExpired):
+        return None, False, ""
+    if head.returncode != 0:
+        return None, False, ""
+    status = git("status", "--porcelain", "--untracked-files=no")
+    diff = git("diff", "HEAD")
+    return head.stdout.strip(), bool(status.stdout.strip()), diff.stdout
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "missing"
+    return out
+
+
+def log_provenance(
+    tracker: RunTracker,
+    *,
+    params: Mapping[str, str],
+    config_yaml: str,
+    config_hash: str,
+    device: str,
+    repo: Path | None = None,
+) -> None:
+    """Params (flattened config), config YAML + hash, git commit / dirty (+ diff), versions, device."""
+    repo = repo or Path(__file__).resolve().parents[1]
+    commit, dirty, diff = git_state(repo)
+    tracker.log_params(params)
+    tags: dict[str, str] = {"i2ploc.config_hash": config_hash, "i2ploc.device": device,
+                            "git.dirty": str(dirty).lower(), "i2ploc.host": platform.node()}
+    if commit:
+        tags["mlflow.source.git.commit"] = commit
+        tags["git.commit"] = commit
+    tags.update({f"version.{k}": v for k, v in package_versions().items()})
+    tracker.set_tags(tags)
+    tracker.log_text(config_yaml, artifact_file="config.yaml")
+    if dirty and diff:
+        tracker.log_text(diff, artifact_file="git_diff.patch")
+
+
+def log_file_text(tracker: RunTracker, *, text: str, name: str) -> None:
+    """Write text to a temp file and upload it under `name` (for CSVs that are big for log_text)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / name
+        path.write_text(text)
+        tracker.log_artifact(path)
+
+
+def _clip(value: str, limit: int) -> str:
+    return value if len(value) <= limit else value[: limit - 20] + "...[truncated]"
+
+
+# ---------------------------------------------------------------- study queries
+# (added for orchestrator.study / queue / report: finding a study's runs by tag)
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    run_id: str
+    status: str
+    run_name: str
+    tags: dict[str, str]
+    params: dict[str, str]
+    metrics: dict[str, float]  # latest value per key
+    start_s: float | None  # epoch seconds
+    end_s: float | None
+
+
+def find_runs(
+    *, experiment: str, tags: Mapping[str, str] | None = None, uri: str | None = None
+) -> list[RunSummary]:
+    """Every run of the experiment whose tags equal `tags` (oldest first); [] when the experiment is absent.
+
+    Reading never creates the experiment, so `study plan` on a fresh store writes nothing.
+    """
+    c = client(uri)
+    exp = c.get_experiment_by_name(experiment)
+    if exp is None:
+        return []
+    clauses = []
+    for key, value in (tags or {}).items():
+        clauses.append(f"tags.`{key}` = '{_quote(str(value))}'")
+    out: list[RunSummary] = []
+    token = None
+    while True:
+        page = c.search_runs([exp.experiment_id], filter_string=" and ".join(clauses), max_results=1000,
+                             order_by=["attributes.start_time ASC"], page_token=token)
+        for run in page:
+            out.append(RunSummary(
+                run_id=run.info.run_id, status=run.info.status, run_name=run.info.run_name,
+                tags=dict(run.data.tags), params=dict(run.data.params),
+                metrics={metric_key(k): v for k, v in run.data.metrics.items()},
+                start_s=run.info.start_time / 1000 if run.info.start_time else None,
+                end_s=run.info.end_time / 1000 if run.info.end_time else None,
+            ))
+        token = page.token
+        if not token:
+            return out
+
+
+def _quote(value: str) -> str:
+    return value.replace("\\", "\\\\").replace("'", "\\'")

@@ -1,0 +1,126 @@
+"""The training loop end to end on a very small synthetic dataset, tracked in a real SQLite store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import train_world
+from train_world import tiny_world
+
+from orchestrator import tracking
+from orchestrator.config import resolve_config
+from orchestrator.errors import StopRun
+from orchestrator.runner import execute_run
+from orchestrator.train import lr_at, rng_state, set_rng_state
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_world(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def memo_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return train_world.memo_world(tmp_path_factory)
+
+
+@pytest.fixture(autouse=True)
+def store(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> str:
+    uri = train_world.shared_store_uri(tmp_path_factory)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    return uri
+
+
+def _cfg(data: Path, **over):
+    base = {"data.path": str(data), "train.batch_size": 8, "data.num_points": 1024, "train.log_every": 1}
+    return resolve_config(preset="tiny", overrides={**base, **over})
+
+
+def test_loss_falls_val_recall_rises_and_everything_is_tracked(memo_world: Path, tmp_path: Path):
+    # A 5 m radius makes the untrained recall low (a handful of positives out of ~26); batches of 4
+    # without warm-up and colour jitter give enough optimiser steps to memorise in 4 short epochs.
+    cfg = _cfg(memo_world, **{"train.epochs": 4, "eval.positive_radius": 5.0, "train.batch_size": 4,
+                              "train.warmup_epochs": 0, "data.color_jitter": 0.0})
+    seen: list[tuple[int, float]] = []
+    out = execute_run(cfg, run_dir=tmp_path / "run", experiment="test-train", run_name="learn",
+                      epoch_callback=lambda e, m: seen.append((e, m["val/recall@1"])))
+    assert out.status == "FINISHED", out.error
+    assert [e for e, _ in seen] == [0, 1, 2, 3, 4]
+    r1 = tracking.metric_history(out.run_id, "val/recall@1")
+    assert [s for s, _ in r1] == [0, 1, 2, 3, 4]
+    assert max(v for _, v in r1[1:]) > r1[0][1]  # above the untrained model's value
+    loss = tracking.metric_history(out.run_id, "train/epoch_loss")
+    assert loss[-1][1] < loss[0][1]
+    info = tracking.get_run(out.run_id)
+    assert info.status == "FINISHED" and info.params["train.epochs"] == "4"
+    assert {"test/recall@1", "test/max_f1", "val/recall@1", "best_epoch"} <= set(out.metrics)
+    assert info.metrics["best/val/recall@1"] == out.metrics["val/recall@1"]
+    assert info.metrics["test/recall@1"] == out.metrics["test/recall@1"]
+    assert {"train/loss", "train/infonce", "train/lr_image", "train/samples_per_s"} <= set(info.metrics)
+    arts = set(tracking.list_artifacts(out.run_id)) | set(tracking.list_artifacts(out.run_id, "plots"))
+    assert {"config.yaml", "checkpoints", "test_queries_2d3d.csv", "plots/test_pr_curve.png",
+            "plots/test_recall_at_n.png"} <= arts
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert out.metrics["val/recall@1"] == pytest.approx(max(v for _, v in r1))
+    assert best["epoch"] == out.metrics["best_epoch"]
+
+
+def test_nan_loss_fails_the_run_with_step_and_terms(world: Path, tmp_path: Path):
+    # tau below float32's smallest normal number: sim / tau overflows and the InfoNCE is NaN.
+    cfg = _cfg(world, **{"train.epochs": 1, "loss.temperature": 1e-39})
+    out = execute_run(cfg, run_dir=tmp_path / "run", experiment="test-train", run_name="nan")
+    assert out.status == "FAILED"
+    assert "non-finite loss at epoch 1, optimiser step 0" in out.error and "infonce=" in out.error
+    info = tracking.get_run(out.run_id)
+    assert info.status == "FAILED" and "non-finite loss" in info.tags[tracking.ERROR_TAG]
+
+
+def test_stop_run_from_the_callback_sets_status_and_reason(world: Path, tmp_path: Path):
+    def prune(epoch, metrics):
+        raise StopRun(status="KILLED", reason="pruned at epoch 0")
+
+    out = execute_run(_cfg(world, **{"train.epochs": 3}), run_dir=tmp_path / "run", experiment="test-train",
+                      run_name="pruned", epoch_callback=prune)
+    info = tracking.get_run(out.run_id)
+    assert out.status == "KILLED" and info.status == "KILLED"
+    assert info.tags[tracking.STOP_REASON_TAG] == "pruned at epoch 0"
+
+
+def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(world: Path, tmp_path: Path):
+    cfg = _cfg(world, **{"train.epochs": 2})
+    full = execute_run(cfg, run_dir=tmp_path / "full", experiment="test-train", run_name="full")
+    assert full.status == "FINISHED", full.error
+
+    def interrupt(epoch, metrics):
+        if epoch == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        execute_run(cfg, run_dir=tmp_path / "cut", experiment="test-train", run_name="cut", epoch_callback=interrupt)
+    first_id = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["mlflow_run_id"]
+    assert tracking.get_run(first_id).status == "KILLED"
+    resumed = execute_run(cfg, run_dir=tmp_path / "cut", experiment="test-train", run_name="cut")
+    assert resumed.status == "FINISHED" and resumed.run_id == first_id  # the same MLflow run
+    assert set(resumed.metrics) == set(full.metrics)
+    for key, value in full.metrics.items():
+        assert resumed.metrics[key] == pytest.approx(value, abs=1e-6, nan_ok=True), key
+    assert [s for s, _ in tracking.metric_history(first_id, "val/recall@1")] == [0, 1, 2]
+
+
+def test_rng_state_round_trips_through_weights_only_load(tmp_path: Path):
+    state = rng_state()
+    torch.save(state, tmp_path / "rng.pt")
+    a = torch.rand(3)
+    set_rng_state(torch.load(tmp_path / "rng.pt", weights_only=True))
+    assert torch.equal(torch.rand(3), a)
+
+
+def test_learning_rate_warms_up_then_follows_the_cosine():
+    kw = dict(base_lr=1e-3, warmup_steps=10, total_steps=110, warmup_start_lr=1e-4, min_lr=1e-5)
+    assert lr_at(step=0, **kw) == pytest.approx(1e-4)
+    assert lr_at(step=5, **kw) == pytest.approx(5.5e-4)
+    assert lr_at(step=10, **kw) == pytest.approx(1e-3)
+    assert lr_at(step=60, **kw) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5))
+    assert lr_at(step=110, **kw) == pytest.approx(1e-5)
