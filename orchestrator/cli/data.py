@@ -1,0 +1,166 @@
+"""`i2ploc data ...`: generate, prepare, check and inspect datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+from rich.table import Table
+
+from orchestrator.log import stdout_console
+
+if TYPE_CHECKING:  # synth imports open3d: only load it when a data command runs
+    from orchestrator.data.prepare import PrepareReport
+    from orchestrator.data.synth import SynthSummary
+
+app = typer.Typer(help="Generate, prepare, check and inspect datasets.", no_args_is_help=True)
+
+
+def synth_table(summary: SynthSummary) -> Table:
+    """The rich table of a SynthSummary (pure: no printing)."""
+    table = Table(title=f"synthetic dataset: {summary.out} (preset {summary.preset}, seed {summary.seed})")
+    for col in ("sequence", "style", "split", "frames", "driven", "loop", "seconds"):
+        table.add_column(col, justify="left" if col in ("sequence", "style", "split") else "right")
+    for s in summary.sequences:
+        table.add_row(s.name, s.style, summary.splits.get(s.name, "-"), str(s.frames), f"{s.length_m:.0f} m",
+                      f"{s.loop_m:.0f} m", f"{s.seconds:.1f}")
+    table.caption = (f"raw KITTI-360 tree {summary.raw}: {summary.raw_bytes / 1e6:.0f} MB; "
+                     f"{'prepared' if summary.prepared else 'not prepared'}; total {summary.seconds:.0f} s")
+    return table
+
+
+@app.command("synth")
+def synth(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder: raw/ (KITTI-360 layout) + the prepared dataset.")],
+    preset: Annotated[str, typer.Option("--preset", "-p", help="Render sizes: tiny, small or paper.")] = "tiny",
+    sequences: Annotated[int, typer.Option("--sequences", "-n", min=1, help="Sequences (worlds); the last two are val and test.")] = 5,
+    seed: Annotated[int, typer.Option("--seed", help="World seed: the same seed gives the same bytes.")] = 0,
+    frames: Annotated[int | None, typer.Option("--frames", min=4, help="Frames per sequence (default: by preset).")] = None,
+    panorama: Annotated[str, typer.Option("--panorama", help="Images of the prepared dataset: rendered (direct) or stitch (from the fisheyes).")] = "rendered",
+    raw_only: Annotated[bool, typer.Option("--raw-only", help="Write only raw/; do not prepare.")] = False,
+    workers: Annotated[int, typer.Option("--workers", "-w", min=0, help="Processes (0: one per core).")] = 0,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing raw/ and prepared dataset.")] = False,
+) -> None:
+    """Generate procedural street worlds ray-cast into KITTI-360's layout, then prepare them."""
+    from orchestrator.data.synth import synthesize
+
+    summary = synthesize(out=out, preset=preset, sequences=sequences, seed=seed, frames=frames,
+                         prepare=not raw_only, panorama=panorama, overwrite=overwrite, workers=workers)
+    stdout_console.print(synth_table(summary))
+
+
+# --------------------------------------------------------------------------- prepare / check / inspect
+
+prepare_app = typer.Typer(help="Convert a raw KITTI-360 or KITTI odometry tree into the prepared format.",
+                          no_args_is_help=True)
+app.add_typer(prepare_app, name="prepare")
+
+RootOpt = Annotated[Path, typer.Option("--root", "-r", help="The raw dataset's root folder.")]
+PreparedOutOpt = Annotated[Path, typer.Option("--out", "-o", help="Folder for the prepared dataset.")]
+SplitOpt = Annotated[
+    list[str] | None,
+    typer.Option("--split", help="SEQUENCE=train|val|test (repeatable); only the named sequences are prepared. "
+                                 "Default: the paper's split."),
+]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace an existing prepared dataset in --out.")]
+
+
+def _parse_splits(items: list[str] | None) -> dict[str, str] | None:
+    from orchestrator.errors import UserError
+
+    if not items:
+        return None
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, split = item.partition("=")
+        if not sep or not name or split not in ("train", "val", "test"):
+            raise UserError(f"--split {item!r}: expected SEQUENCE=train|val|test")
+        out[name] = split
+    return out
+
+
+def prepare_table(report: PrepareReport) -> Table:
+    """The rich table of a PrepareReport (pure: no printing)."""
+    table = Table(title=f"prepared dataset: {report.out}")
+    for col in ("sequence", "split", "frames", "queries", "database"):
+        table.add_column(col, justify="left" if col in ("sequence", "split") else "right")
+    for name, s in report.sequences.items():
+        table.add_row(name, s["split"], str(s["frames"]), str(s["queries"]), str(s["frames"] - s["queries"]))
+    table.caption = f"{len(report.skipped)} frame(s) skipped (listed in dataset.yaml `skipped`)"
+    return table
+
+
+@prepare_app.command("kitti360")
+def prepare_kitti360_cmd(
+    root: RootOpt,
+    out: PreparedOutOpt,
+    perspective: Annotated[bool, typer.Option("--perspective", help="Use rectified image_00 instead of stitching "
+                                                                    "the image_02/03 fisheyes into panoramas.")] = False,
+    rendered: Annotated[bool, typer.Option("--rendered", help="Use the panoramas a synthetic root renders directly "
+                                                              "(data_2d_pano).")] = False,
+    split: SplitOpt = None,
+    height: Annotated[int | None, typer.Option("--height", min=1, help="Stored image height (width follows: "
+                                                                       "2 x height for panoramas).")] = None,
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """KITTI-360 (or `data synth`'s raw/ tree): panoramas, 40 x 40 m submaps, query/database every 3 m."""
+    from orchestrator.data.prepare import prepare_kitti360
+    from orchestrator.errors import UserError
+
+    if perspective and rendered:
+        raise UserError("--perspective and --rendered exclude each other")
+    mode = "perspective" if perspective else "rendered" if rendered else "stitch"
+    size = None
+    if height is not None:
+        if mode == "perspective":
+            raise UserError("--height applies to panoramas; perspective images keep the camera's size")
+        size = (height, 2 * height)
+    report = prepare_kitti360(root=root, out=out, panorama=mode, splits=_parse_splits(split), image_size=size,
+                              overwrite=overwrite)
+    stdout_console.print(prepare_table(report))
+
+
+@prepare_app.command("kitti")
+def prepare_kitti_cmd(
+    root: RootOpt,
+    out: PreparedOutOpt,
+    split: SplitOpt = None,
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """KITTI odometry: image_2 queries, raw Velodyne scans as the database, Tr from calib.txt."""
+    from orchestrator.data.prepare import prepare_kitti
+
+    report = prepare_kitti(root=root, out=out, splits=_parse_splits(split), overwrite=overwrite)
+    stdout_console.print(prepare_table(report))
+
+
+@app.command("check")
+def check(
+    directory: Annotated[Path, typer.Argument(help="A prepared dataset folder.")],
+) -> None:
+    """List every problem of a prepared dataset (missing/unreadable files, wrong sizes, bad rows); exit 2 if any."""
+    from orchestrator.data.check import check_dataset
+    from orchestrator.errors import DataError
+
+    problems = check_dataset(directory)
+    for p in problems:
+        stdout_console.print(str(p), markup=False, highlight=False, soft_wrap=True)
+    if problems:
+        raise DataError(f"{directory}: {len(problems)} problem(s) found (paths above are relative to it)")
+    stdout_console.print(f"{directory}: no problems found", markup=False, highlight=False, soft_wrap=True)
+
+
+@app.command("inspect")
+def inspect(
+    directory: Annotated[Path, typer.Argument(help="A prepared dataset folder.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("preview.png"),
+    sequence: Annotated[str | None, typer.Option("--sequence", help="Sequence (default: the first val/test one).")] = None,
+    frame: Annotated[int | None, typer.Option("--frame", help="Frame (default: the sequence's first query).")] = None,
+) -> None:
+    """A picture of one frame: its image, its submap from above (colour = height), the trajectory with
+    query/database marks and its positives."""
+    from orchestrator.data.preview import render_preview
+
+    path = render_preview(root=directory, out=out, sequence=sequence, frame=frame)
+    stdout_console.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
