@@ -1,0 +1,62 @@
+"""`i2ploc demo` (what `make demo` runs): synthetic data -> the demo study -> its report."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from orchestrator import queue as q
+from orchestrator import report as rp
+from orchestrator import tracking
+from orchestrator.cli import report as report_cli
+from orchestrator.cli import study as study_cli
+from orchestrator.log import stdout_console
+from orchestrator.study import load_study
+
+log = logging.getLogger(__name__)
+
+DEMO_STUDY = "demo"
+# The demo's world (studies/demo.yaml reads it from data/demo): the tiny render preset with the
+# minimum of sequences (train, val, test) and fewer frames than the default, for the 10-minute budget.
+SYNTH_PRESET = "tiny"
+SYNTH_SEQUENCES = 3
+SYNTH_FRAMES = 160
+SYNTH_SEED = 0
+
+
+def demo(
+    workers: Annotated[int | None, typer.Option("--workers", "-w", min=1, help="Worker processes.")] = None,
+    devices: Annotated[str | None, typer.Option("--devices", "-d", help="'cpu' or GPU indices.")] = None,
+) -> None:
+    """Generate the synthetic data if absent, run the demo study, print its report and the MLflow UI command."""
+    study = load_study(DEMO_STUDY)
+    data = Path(study.runs[0].config.data.path)
+    if not (data / "dataset.yaml").is_file():
+        from orchestrator.data.synth import synthesize
+
+        log.info("generating the synthetic dataset in %s (once)", data)
+        synthesize(out=data, preset=SYNTH_PRESET, sequences=SYNTH_SEQUENCES, frames=SYNTH_FRAMES, seed=SYNTH_SEED,
+                   overwrite=(data / "raw").exists())
+    if workers is None and q.parse_devices(devices, workers=None) == ["cpu"]:
+        # On CPU, two single-threaded runs side by side use 2 cores better than one run with 2 threads
+        # (data loading runs in the training process: data.workers is 0 in the demo).
+        workers = max(1, min(2, q.cpu_threads(1)))
+    try:
+        study_cli.launch(DEMO_STUDY, workers=workers, devices=devices, storage=None, quiet=False, launch="run")
+    finally:
+        table = rp.build_report(study)
+        if any(r.seeds for r in table.rows):
+            report_cli.print_report(table)
+        stdout_console.print("Open the runs in MLflow:\n  " + mlflow_command(tracking.tracking_uri()),
+                             highlight=False, soft_wrap=True)  # one line, to copy as it is
+
+
+def mlflow_command(uri: str) -> str:
+    """The `mlflow server` command for this store; a relative SQLite path made absolute so it works anywhere."""
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not Path(uri[len(prefix):]).is_absolute():
+        uri = prefix + str(Path(uri[len(prefix):]).resolve())
+    return f"mlflow server --backend-store-uri {uri} --host 127.0.0.1 --port 5000"

@@ -1,0 +1,167 @@
+"""`i2ploc study list | show | plan | run | work`: ablation studies from study files."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Annotated
+
+import typer
+from rich.console import Group
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+
+from orchestrator import study as st
+from orchestrator.cli.common import QuietOpt
+from orchestrator.log import console, stdout_console
+
+app = typer.Typer(help="Ablation studies: list, show, plan, run and join (work) from study files.",
+                  no_args_is_help=True)
+
+NameArg = Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")]
+WorkersOpt = Annotated[int | None, typer.Option("--workers", "-w", min=1,
+                                                help="Worker processes (default: one per device).")]
+DevicesOpt = Annotated[str | None, typer.Option("--devices", "-d",
+                                                help="'cpu' or GPU indices like 0,1 (default: every GPU, else cpu).")]
+StorageOpt = Annotated[str | None, typer.Option(
+    "--storage", help="Queue storage: postgresql://user@host/db to share across machines (default: a journal "
+                      "file under mlruns/queue/).")]
+
+
+@app.command("list")
+def list_cmd() -> None:
+    """The study files found (./studies, then the shipped ones)."""
+    table = Table(title="studies")
+    for col in ("name", "rows", "seeds", "runs", "description"):
+        table.add_column(col, justify="right" if col in ("rows", "seeds", "runs") else "left")
+    for path in st.list_studies():
+        s = st.load_study(path)
+        table.add_row(s.name, str(len(s.rows)), str(len(s.spec.seeds)), str(len(s.unique_runs())),
+                      s.spec.description)
+    stdout_console.print(table)
+
+
+@app.command("show")
+def show(name: NameArg) -> None:
+    """Rows, their overrides and config hashes (nothing runs)."""
+    s = st.load_study(name)
+    stdout_console.print(f"[bold]{s.name}[/]  {s.spec.description}\n[dim]{s.path}[/]")
+    table = Table()
+    table.add_column("row")
+    table.add_column("overrides (beyond base)")
+    table.add_column("config hashes (per seed)")
+    base = st.flatten_overrides(s.spec.base)
+    for row, overrides in s.rows.items():
+        extra = {k: v for k, v in overrides.items() if base.get(k, object()) != v or k not in base}
+        label = row + (" (baseline)" if row == s.baseline else "")
+        table.add_row(label, ", ".join(f"{k}={v}" for k, v in extra.items()) or "-",
+                      " ".join(r.config_hash for r in s.runs_of(row)))
+    stdout_console.print(table)
+    stdout_console.print(f"base: {base or '-'}; seeds: {s.spec.seeds}; {len(s.unique_runs())} unique runs"
+                         + ("; has a tune block" if s.spec.tune else ""))
+
+
+@app.command("plan")
+def plan(name: NameArg, storage: StorageOpt = None, workers: WorkersOpt = None) -> None:
+    """Every planned run with its state (done / running / failed / pending) and estimated time."""
+    s = st.load_study(name)
+    entries = st.plan_study(s, storage=storage)
+    stdout_console.print(plan_table(s, entries))
+    counts = {k: sum(e.state == k for e in entries) for k in ("done", "running", "failed", "pending")}
+    left = st.remaining_seconds(entries, workers=workers or 1)
+    eta = "unknown (nothing finished yet)" if left is None else _hms(left)
+    stdout_console.print(f"{len(entries)} runs: " + ", ".join(f"{v} {k}" for k, v in counts.items())
+                         + f"; estimated time left with {workers or 1} worker(s): {eta}")
+
+
+def plan_table(s: st.Study, entries: list[st.PlanEntry]) -> Table:
+    table = Table(title=f"plan: {s.name}")
+    for col in ("row", "seed", "config hash", "status", "time"):
+        table.add_column(col, justify="right" if col in ("seed", "time") else "left")
+    style = {"done": "green", "running": "cyan", "failed": "red", "pending": "yellow"}
+    for e in entries:
+        shared = f" (= {', '.join(e.also_rows)})" if e.also_rows else ""
+        t = "?" if e.duration_s is None else ("~" if e.estimated else "") + _hms(e.duration_s)
+        table.add_row(e.run.row + shared, str(e.run.seed), e.run.config_hash,
+                      f"[{style[e.state]}]{e.state}[/]", t)
+    return table
+
+
+@app.command("run")
+def run(name: NameArg, workers: WorkersOpt = None, devices: DevicesOpt = None, storage: StorageOpt = None,
+        quiet: QuietOpt = False) -> None:
+    """Run what is missing (resumes interrupted runs, retries failed ones); exit 1 unless every run finished."""
+    launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="run")
+
+
+@app.command("work")
+def work(name: NameArg, storage: Annotated[str, typer.Option("--storage", help="The shared queue, e.g. "
+                                                                               "postgresql://user@host/db.")],
+         workers: WorkersOpt = None, devices: DevicesOpt = None, quiet: QuietOpt = False) -> None:
+    """Join a study's shared queue from this machine (point MLFLOW_TRACKING_URI at the shared server)."""
+    launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="work")
+
+
+def launch(name: str, *, workers: int | None, devices: str | None, storage: str | None, quiet: bool,
+            launch: str) -> None:
+    s = st.load_study(name)
+    live = None if quiet or not console.is_terminal else Live(console=console, refresh_per_second=4, transient=False)
+    seen: list[str] = []
+
+    def update(snap: st.Snapshot) -> None:
+        if live is not None:
+            live.update(status_view(snap))
+        else:  # plain log lines when not on a terminal
+            for line in snap.last_events:
+                if line not in seen:
+                    seen.append(line)
+                    console.print(line, markup=False, highlight=False)
+
+    if live is not None:
+        live.start()
+    try:
+        result = st.run_study(s, workers=workers, devices=devices, storage=storage, on_update=update,
+                              launch=launch)  # type: ignore[arg-type]
+    finally:
+        if live is not None:
+            live.stop()
+    if result.executed == 0 and result.complete:
+        stdout_console.print(f"{s.name}: all {result.total} runs already finished; nothing to run")
+        return
+    msg = (f"{s.name}: {result.finished}/{result.total} runs finished; {result.executed} executed in "
+           f"{_hms(result.wall_s)} with {result.workers} worker(s)")
+    if result.overhead_per_run_s is not None:
+        msg += f"; orchestration overhead {result.overhead_per_run_s:.1f} s/run"
+    stdout_console.print(msg)
+    for row, seed, h, reason in result.failed:
+        stdout_console.print(f"[red]not finished[/]: {row} seed {seed} ({h}): {reason.splitlines()[0][:200]}")
+    if not result.complete:
+        stdout_console.print(f"run `i2ploc study run {name}` again to retry / resume what is missing")
+        sys.exit(1)
+
+
+def status_view(snap: st.Snapshot) -> Group:
+    """The live view (pure): study counts, one line per worker, the latest events."""
+    elapsed = time.time() - snap.started if snap.started else 0.0
+    head = Text.assemble((f"{snap.study}  ", "bold"), (f"done {snap.done}", "green"), "  ",
+                         (f"running {snap.running}", "cyan"), "  ", (f"pending {snap.pending}", "yellow"), "  ",
+                         (f"failed {snap.failed}", "red"), f"  of {snap.total}   {_hms(elapsed)}")
+    table = Table(box=None, show_header=True, pad_edge=False)
+    for col in ("worker", "device", "run", "progress", "time"):
+        table.add_column(col)
+    for i, w in sorted(snap.workers.items()):
+        if w.state == "running":
+            frac = w.epoch / w.epochs if w.epochs else 0.0
+            bar = "█" * int(frac * 20) + "░" * (20 - int(frac * 20))
+            table.add_row(f"w{i}", w.device, f"{w.row} seed {w.seed} ({w.config_hash})",
+                          f"{bar} epoch {w.epoch}/{w.epochs}", _hms(time.time() - w.started))
+        else:
+            table.add_row(f"w{i}", w.device, f"[dim]{w.state}[/]", "", "")
+    events = Text("\n".join(snap.last_events[-3:]), style="dim")
+    return Group(head, table, events)
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
