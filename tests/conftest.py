@@ -6,7 +6,9 @@ import os
 import shutil
 import socket
 import subprocess
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -34,7 +36,7 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="session")
-def postgres_url(tmp_path_factory: pytest.TempPathFactory) -> str:
+def postgres_url() -> Iterator[str]:
     """A PostgreSQL server URL: the one `.ci/run` started (I2PLOC_TEST_POSTGRES_URL), else one of our own.
 
     Our own is initdb'd in a temp dir, listens on 127.0.0.1 only and is stopped at session end.
@@ -46,17 +48,21 @@ def postgres_url(tmp_path_factory: pytest.TempPathFactory) -> str:
     initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
     if not initdb or not pg_ctl:
         pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found; install postgresql-15")
-    base = tmp_path_factory.mktemp("pg")
-    datadir, sockdir = base / "data", base / "sock"
-    sockdir.mkdir()
     run_as: list[str] = []
+    owner: str | None = None
     if os.geteuid() == 0:  # initdb refuses to run as root: use an unprivileged account
         for user in ("postgres", "nobody"):
             if subprocess.run(["id", user], capture_output=True).returncode == 0:
-                run_as = ["runuser", "-u", user, "--"]
-                shutil.chown(base, user=user)
-                shutil.chown(sockdir, user=user)
+                run_as, owner = ["runuser", "-u", user, "--"], user
                 break
+    # Not under pytest's temp dir: as root that dir is private (0700) and the server's account
+    # could not enter it.
+    base = Path(tempfile.mkdtemp(prefix="i2ploc-pg-"))
+    datadir, sockdir = base / "data", base / "sock"
+    sockdir.mkdir()
+    if owner:
+        shutil.chown(base, user=owner)
+        shutil.chown(sockdir, user=owner)
     subprocess.run([*run_as, initdb, "-D", str(datadir), "-U", "i2ploc", "--auth=trust", "-E", "UTF8"],
                    check=True, capture_output=True)
     port = _free_port()
@@ -74,6 +80,7 @@ def postgres_url(tmp_path_factory: pytest.TempPathFactory) -> str:
         yield f"postgresql://i2ploc@127.0.0.1:{port}/i2ploc_test"
     finally:
         subprocess.run([*run_as, pg_ctl, "-D", str(datadir), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(base, ignore_errors=True)
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ from typing import Annotated
 
 import click
 import typer
-
 from rich.markup import escape
 
 from orchestrator.log import console, setup_logging
