@@ -11,7 +11,16 @@ import sys
 import typer
 
 from orchestrator.cli import common
+from orchestrator.cli import data as data_cli
+from orchestrator.cli import demo as demo_cli
+from orchestrator.cli import evaluate as evaluate_cli
 from orchestrator.cli import model as model_cli
+from orchestrator.cli import report as report_cli
+from orchestrator.cli import runs as runs_cli
+from orchestrator.cli import study as study_cli
+from orchestrator.cli import train as train_cli
+from orchestrator.cli import tune as tune_cli
+from orchestrator.cli import ui as ui_cli
 from orchestrator.errors import UserError
 
 app = typer.Typer(
@@ -23,6 +32,15 @@ app = typer.Typer(
 )
 app.callback()(common.global_options)
 app.add_typer(model_cli.app, name="model")
+app.command("train")(train_cli.train)
+app.command("eval")(evaluate_cli.evaluate)
+app.add_typer(data_cli.app, name="data")
+app.add_typer(study_cli.app, name="study")
+app.command("report")(report_cli.report)
+app.command("demo")(demo_cli.demo)
+app.add_typer(runs_cli.app, name="runs")
+app.add_typer(tune_cli.app, name="tune")
+app.command("ui")(ui_cli.ui)
 
 
 def main() -> None:

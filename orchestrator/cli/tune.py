@@ -1,0 +1,136 @@
+"""`i2ploc tune NAME ...` (search) and `i2ploc tune best NAME [--write-row ROW]` (results).
+
+`tune NAME` with no sub-command runs the search: the group below treats a first word that is
+not a sub-command as the study name of the hidden `run` command (a study called "best" is
+`i2ploc tune run best`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+import click
+import typer
+from rich.console import Group
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+from typer.core import TyperGroup
+
+from orchestrator import tune as tn
+from orchestrator.errors import UserError
+from orchestrator.log import console, stdout_console
+from orchestrator.study import load_study
+
+MAX_ROWS = 15  # trials shown in the live view (the latest ones; the best is always in the header)
+
+
+class _DefaultRun(TyperGroup):
+    """A group whose first argument may be a study name: `tune demo` = `tune run demo`."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        if args and not args[0].startswith("-") and args[0] not in self.commands:
+            args = ["run", *args]
+        return super().parse_args(ctx, args)
+
+
+app = typer.Typer(cls=_DefaultRun, no_args_is_help=True, help=(
+    "Tune a study's `tune` block with Optuna (pruned, resumable).\n\n"
+    "i2ploc tune NAME [--n-trials N] [--timeout S] [--workers N] [--devices ...] [--storage URL]: run or "
+    "continue the search (options: i2ploc tune run --help).\n\n"
+    "i2ploc tune best NAME [--write-row ROW]: the best parameters (optionally as a new row of the study file)."))
+
+StorageOpt = Annotated[str | None, typer.Option("--storage", help="Optuna storage URL (default: journal file "
+                                                "under mlruns/queue; postgresql://... across machines).")]
+
+
+@app.command("run", hidden=True)
+def run(
+    name: Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")],
+    n_trials: Annotated[int | None, typer.Option("--n-trials", min=1, help="Trials per tuned row.")] = None,
+    timeout: Annotated[float | None, typer.Option("--timeout", min=1, help="Seconds per tuned row.")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")] = 1,
+    devices: Annotated[str | None, typer.Option("--devices", help="cpu or GPU indices like 0,1.")] = None,
+    storage: StorageOpt = None,
+    row: Annotated[str | None, typer.Option("--row", help="Tune only this row.")] = None,
+    run_fn: Annotated[str | None, typer.Option("--run-fn", hidden=True)] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live view.")] = False,
+) -> None:
+    """Run (or continue) the search of study NAME."""
+    study = load_study(name)
+    live = None if quiet or not console.is_terminal else Live(console=console, refresh_per_second=2, transient=False)
+    try:
+        if live:
+            live.start()
+        results = tn.run_tune(study, row=row, n_trials=n_trials, timeout_s=timeout, workers=workers,
+                              devices=devices, storage=storage, run_fn=run_fn,
+                              on_update=(lambda s: live.update(render_snapshot(s))) if live else None)
+    finally:
+        if live:
+            live.stop()
+    for r in results:
+        stdout_console.print(result_line(r), highlight=False)
+
+
+@app.command("best")
+def best(
+    name: Annotated[str, typer.Argument(help="Study name or path.")],
+    write_row: Annotated[str | None, typer.Option("--write-row", help="Add the best parameters as this row.")] = None,
+    row: Annotated[str | None, typer.Option("--row", help="The tuned row (needed when several are tuned).")] = None,
+    storage: StorageOpt = None,
+) -> None:
+    """Print the best parameters; --write-row adds them to the study file as a named row."""
+    study = load_study(name)
+    found = tn.best_params(study, row=row, storage=storage)
+    for b in found:
+        stdout_console.print(best_table(b))
+    if write_row:
+        if len(found) != 1:
+            raise UserError(f"--write-row: {len(found)} tuned rows ({', '.join(b.row for b in found)}); pick one with --row")
+        path = tn.write_row(study, row=write_row, best=found[0])
+        stdout_console.print(f"added row {write_row!r} to {path}; `i2ploc study run {study.name}` repeats it over "
+                             f"the reporting seeds {study.spec.seeds}", highlight=False)
+
+
+# --------------------------------------------------------------------------- rendering (pure)
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def render_snapshot(s: tn.TuneSnapshot) -> Group:
+    budget = f"{s.used}/{s.n_trials}" if s.n_trials else f"{s.used}"
+    best = (f"best so far: {s.best_value:.4f} (trial {s.best_number})" if s.best_value is not None
+            else "best so far: -")
+    head = Text(f"{s.name}   trials {budget}   {best}   {time.time() - s.started:.0f} s", style="bold")
+    table = Table(expand=False, show_edge=False)
+    keys = list(dict.fromkeys(k for t in s.trials for k in t.params))
+    for col in ("#", "state", *[k.split(".")[-1] for k in keys], "epoch", "value"):
+        table.add_column(col, justify="right" if col not in ("state",) else "left")
+    style = {"COMPLETE": "green", "PRUNED": "yellow", "FAIL": "red", "RUNNING": "cyan"}
+    for t in s.trials[-MAX_ROWS:]:
+        mark = "bold" if t.number == s.best_number else ""
+        table.add_row(str(t.number), Text(t.state, style=style.get(t.state, "dim")),
+                      *[_fmt(t.params.get(k, "")) for k in keys], f"{t.epoch}/{s.steps}",
+                      "" if t.value is None else f"{t.value:.4f}", style=mark)
+    return Group(head, table)
+
+
+def result_line(r: tn.TuneResult) -> str:
+    best = "no completed trial" if r.best_value is None else (
+        f"best {r.best_value:.4f} (trial {r.best_number}: "
+        + ", ".join(f"{k}={_fmt(v)}" for k, v in r.best_params.items()) + ")")
+    default = "" if r.default_value is None else f"; defaults {r.default_value:.4f}"
+    return (f"{r.name}: {r.budget_used} trials ({r.complete} complete, {r.pruned} pruned, {r.failed} failed); "
+            f"{best}{default}; epochs run {r.epochs_run} of {r.epochs_full} (pruning saved {r.epochs_saved}); "
+            f"{r.wall_s:.0f} s; MLflow parent run {r.parent_run_id}")
+
+
+def best_table(b: tn.Best) -> Table:
+    t = Table(title=f"{b.name}: best trial {b.number} of {b.trials}, value {b.value:.4f}"
+              + ("" if b.default_value is None else f" (defaults: {b.default_value:.4f})"))
+    t.add_column("key")
+    t.add_column("value", justify="right")
+    for k, v in b.params.items():
+        t.add_row(k, _fmt(v))
+    return t

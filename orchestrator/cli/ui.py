@@ -1,0 +1,166 @@
+"""`i2ploc ui [--port P] [--storage URL] [--study NAME]`: MLflow and optuna-dashboard, on 127.0.0.1.
+
+The MLflow server reads the project's tracking store (MLFLOW_TRACKING_URI or the default SQLite
+file); optuna-dashboard reads the Optuna storage of the studies' queues and tuning (the given
+--storage, the journal file of --study, else the most recently written journal under
+mlruns/queue). Both are child processes in their own process groups, stopped on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from orchestrator import tracking
+from orchestrator.errors import UserError
+from orchestrator.log import stdout_console
+from orchestrator.storage import DEFAULT_QUEUE_DIR, default_journal_path, open_storage
+
+log = logging.getLogger(__name__)
+HOST = "127.0.0.1"  # never another interface: the stores hold unpublished results
+
+
+@dataclass(frozen=True)
+class Servers:
+    mlflow_url: str | None  # None when MLFLOW_TRACKING_URI already names a server (nothing started)
+    dashboard_url: str | None  # None when there is no Optuna storage yet
+    tracking_uri: str
+    storage: str | None
+    processes: tuple[subprocess.Popen[bytes], ...]
+
+
+def dashboard_storage(*, storage: str | None, study: str | None, queue_dir: Path | None = None) -> str | None:
+    """What optuna-dashboard should open (a journal path or an RDB URL); None when nothing exists yet."""
+    if storage:
+        return open_storage(storage, study=study or "ui", parallel=False).url  # validates the URL
+    if study:
+        path = default_journal_path(study, root=queue_dir)
+        if not path.is_file():
+            raise UserError(f"--study {study!r}: no journal {path} yet (run `i2ploc study run` or `i2ploc tune` first)")
+        return str(path)
+    journals = sorted((queue_dir or DEFAULT_QUEUE_DIR).glob("*.journal"), key=lambda p: p.stat().st_mtime)
+    return str(journals[-1]) if journals else None
+
+
+def _executable(name: str) -> str:
+    beside = Path(sys.executable).parent / name  # the venv's own copy first
+    found = str(beside) if beside.is_file() else shutil.which(name)
+    if not found:
+        raise UserError(f"{name} not found beside {sys.executable} or on PATH (pip install {name})")
+    return found
+
+
+def _artifact_root(uri: str) -> list[str]:
+    if uri.startswith("sqlite:///"):
+        root = Path(uri[len("sqlite:///"):]).parent / "artifacts"
+        root.mkdir(parents=True, exist_ok=True)
+        return ["--default-artifact-root", root.resolve().as_uri()]
+    return []
+
+
+def _wait_http(url: str, *, proc: subprocess.Popen[bytes], timeout_s: float, name: str) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if proc.poll() is not None:
+            raise UserError(f"{name} exited with code {proc.returncode} before answering on {url} "
+                            "(is the port taken? try --port)")
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status < 500:
+                    return
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(0.3)
+    raise UserError(f"{name} did not answer on {url} within {timeout_s:.0f} s")
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)  # the group we created: mlflow's uvicorn workers too
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str | None = None,
+          study: str | None = None, queue_dir: Path | None = None, ready_timeout_s: float = 90.0,
+          log_dir: Path | None = None) -> Iterator[Servers]:
+    """Start both servers, wait until they answer HTTP, yield their addresses, stop them on exit."""
+    uri = tracking.tracking_uri()
+    target = dashboard_storage(storage=storage, study=study, queue_dir=queue_dir)
+    procs: list[subprocess.Popen[bytes]] = []
+    out = (lambda name: open(log_dir / f"{name}.log", "wb")) if log_dir else (lambda name: subprocess.DEVNULL)
+    try:
+        mlflow_url = None
+        if not uri.startswith(("http://", "https://")):
+            if uri.startswith("sqlite:///"):
+                Path(uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+            cmd = [_executable("mlflow"), "server", "--backend-store-uri", uri, *_artifact_root(uri),
+                   "--host", HOST, "--port", str(port), "--workers", "1"]
+            procs.append(subprocess.Popen(cmd, stdout=out("mlflow"), stderr=subprocess.STDOUT, start_new_session=True))
+            mlflow_url = f"http://{HOST}:{port}"
+        dashboard_url = None
+        if target is not None:
+            dport = dashboard_port or port + 1
+            cmd = [_executable("optuna-dashboard"), target, "--host", HOST, "--port", str(dport), "--quiet"]
+            procs.append(subprocess.Popen(cmd, stdout=out("optuna-dashboard"), stderr=subprocess.STDOUT,
+                                          start_new_session=True))
+            dashboard_url = f"http://{HOST}:{dport}"
+        i = 0
+        if mlflow_url:
+            _wait_http(f"{mlflow_url}/health", proc=procs[i], timeout_s=ready_timeout_s, name="mlflow server")
+            i += 1
+        if dashboard_url:
+            _wait_http(f"{dashboard_url}/", proc=procs[i], timeout_s=ready_timeout_s, name="optuna-dashboard")
+        yield Servers(mlflow_url=mlflow_url, dashboard_url=dashboard_url, tracking_uri=uri, storage=target,
+                      processes=tuple(procs))
+    finally:
+        for p in procs:
+            _stop(p)
+
+
+def ui(
+    port: Annotated[int, typer.Option("--port", help="MLflow port; optuna-dashboard uses the next one.")] = 5000,
+    storage: Annotated[str | None, typer.Option("--storage", help="Optuna storage URL for the dashboard.")] = None,
+    study: Annotated[str | None, typer.Option("--study", help="Show this study's journal in the dashboard.")] = None,
+) -> None:
+    """Start the MLflow UI and optuna-dashboard on 127.0.0.1; Ctrl-C stops both."""
+    with serve(port=port, storage=storage, study=study) as s:
+        if s.mlflow_url:
+            stdout_console.print(f"MLflow UI:        {s.mlflow_url}   (store {s.tracking_uri})", highlight=False)
+        else:
+            stdout_console.print(f"MLflow UI:        {s.tracking_uri}   (MLFLOW_TRACKING_URI: already a server)",
+                                 highlight=False)
+        if s.dashboard_url:
+            stdout_console.print(f"optuna-dashboard: {s.dashboard_url}   (storage {s.storage})", highlight=False)
+        else:
+            log.warning("optuna-dashboard not started: no Optuna storage yet under %s (run `i2ploc tune NAME` "
+                        "or `i2ploc study run NAME`, or pass --storage)", DEFAULT_QUEUE_DIR)
+        stdout_console.print("Ctrl-C stops both.", highlight=False)
+        try:
+            while all(p.poll() is None for p in s.processes):
+                time.sleep(0.5)
+            dead = [p.args[0] for p in s.processes if p.poll() is not None]
+            raise UserError(f"{', '.join(map(str, dead))} stopped unexpectedly")
+        except KeyboardInterrupt:
+            stdout_console.print("stopping", highlight=False)

@@ -1,0 +1,100 @@
+"""`i2ploc ui`: a real mlflow server and a real optuna-dashboard on 127.0.0.1, then stopped."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import optuna
+import pytest
+
+from orchestrator.cli import ui as ui_cli
+from orchestrator.errors import UserError
+from orchestrator.storage import open_storage
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get(url: str) -> tuple[int, str]:
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return r.status, r.read().decode(errors="replace")
+
+
+@pytest.fixture
+def project(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    qs = open_storage(None, study="uistudy")  # mlruns/queue/uistudy.journal, as `tune` makes it
+    optuna.create_study(study_name="tune:uistudy:row", storage=qs.storage, direction="maximize")
+    return tmp_path
+
+
+def test_dashboard_storage_choice(project: Path) -> None:
+    assert ui_cli.dashboard_storage(storage=None, study=None) == str(Path("mlruns/queue/uistudy.journal"))
+    assert ui_cli.dashboard_storage(storage=None, study="uistudy").endswith("uistudy.journal")
+    with pytest.raises(UserError, match="no journal"):
+        ui_cli.dashboard_storage(storage=None, study="nope")
+    with pytest.raises(UserError, match="unsupported scheme"):
+        ui_cli.dashboard_storage(storage="mysql://x/y", study=None)
+
+
+@pytest.mark.slow
+def test_serve_starts_both_on_loopback_and_stops_them(project: Path) -> None:
+    port, dport = _free_port(), _free_port()
+    with ui_cli.serve(port=port, dashboard_port=dport, log_dir=project) as s:
+        assert s.mlflow_url == f"http://127.0.0.1:{port}" and s.dashboard_url == f"http://127.0.0.1:{dport}"
+        status, _ = _get(f"{s.mlflow_url}/health")
+        assert status == 200
+        status, body = _get(f"{s.mlflow_url}/api/2.0/mlflow/experiments/search?max_results=10")
+        assert status == 200 and "Default" in body  # it reads the project's store
+        status, body = _get(f"{s.dashboard_url}/api/studies")
+        assert status == 200 and "tune:uistudy:row" in body  # it reads the study storage
+        procs = s.processes
+        # bound to loopback only: the machine's other address does not answer
+        other = socket.gethostbyname(socket.gethostname())
+        if not other.startswith("127."):
+            with pytest.raises(OSError):
+                socket.create_connection((other, port), timeout=2).close()
+    assert all(p.poll() is not None for p in procs)
+
+
+@pytest.mark.slow
+def test_cli_ui_prints_addresses_and_ctrl_c_stops(project: Path) -> None:
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", "ui", "--port", str(port)],
+                            cwd=project, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True, text=True)
+    lines: list[str] = []
+    try:
+        t0 = time.time()
+        assert proc.stdout is not None
+        while time.time() - t0 < 180:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "Ctrl-C" in line:
+                break
+        out = "".join(lines)
+        assert f"http://127.0.0.1:{port}" in out and f"http://127.0.0.1:{port + 1}" in out, out
+        assert _get(f"http://127.0.0.1:{port + 1}/api/studies")[0] == 200
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal sends to the group
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    for p in (port, port + 1):
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", p), timeout=2).close()
