@@ -97,18 +97,7 @@ class Queue:
         return self.storage.get_all_trials(self.study_id, deepcopy=False, states=tuple(states) if states else None)
 
     def is_stale(self, t: FrozenTrial, *, now: float | None = None) -> bool:
-        """A RUNNING trial whose worker is gone (pid dead on this host) or silent past the grace period."""
-        if t.state != TrialState.RUNNING:
-            return False
-        attrs = t.user_attrs
-        now = time.time() if now is None else now
-        if A_PID not in attrs:
-            # popped but not yet leased (a worker between its pop and its first attr write)
-            started = t.datetime_start.timestamp() if t.datetime_start else now
-            return now - started > self.qs.grace_s
-        if attrs.get(A_HOST) == self.host:
-            return not _pid_alive(int(attrs[A_PID]))
-        return now - float(attrs.get(A_BEAT, 0.0)) > self.qs.grace_s
+        return is_stale(t, host=self.host, grace_s=self.qs.grace_s, now=now)
 
     def counts(self, *, finished_hashes: Iterable[str] = ()) -> dict[str, int]:
         """done / running / pending / failed, one per config hash (the latest trial of a hash decides)."""
@@ -236,7 +225,25 @@ class Queue:
             return False
 
 
-def _pid_alive(pid: int) -> bool:
+def is_stale(t: FrozenTrial, *, host: str, grace_s: float, now: float | None = None) -> bool:
+    """A RUNNING trial whose worker is gone (pid dead on this host) or silent past the grace period.
+
+    Shared by the study queue and the tuner: both lease trials with the same user attrs.
+    """
+    if t.state != TrialState.RUNNING:
+        return False
+    attrs = t.user_attrs
+    now = time.time() if now is None else now
+    if A_PID not in attrs:
+        # popped but not yet leased (a worker between its pop and its first attr write)
+        started = t.datetime_start.timestamp() if t.datetime_start else now
+        return now - started > grace_s
+    if attrs.get(A_HOST) == host:
+        return not pid_alive(int(attrs[A_PID]))
+    return now - float(attrs.get(A_BEAT, 0.0)) > grace_s
+
+
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -302,8 +309,8 @@ def worker_main(spec: WorkerSpec, events: Any = None) -> int:
     if spec.tracking_uri:
         os.environ["MLFLOW_TRACKING_URI"] = spec.tracking_uri
     # Ctrl-C reaches every process of the terminal's group; SIGTERM (from the launcher) acts the same.
-    signal.signal(signal.SIGTERM, _raise_interrupt)
-    signal.signal(signal.SIGINT, _raise_interrupt)
+    signal.signal(signal.SIGTERM, raise_interrupt)
+    signal.signal(signal.SIGINT, raise_interrupt)
     from orchestrator import tracking
     from orchestrator.log import setup_logging
 
@@ -426,7 +433,7 @@ def _emitter(events: Any, index: int) -> Callable[[WorkerEvent], None]:
     return emit
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
+def raise_interrupt(signum: int, frame: Any) -> None:
     # Once: Ctrl-C (SIGINT) and the launcher's SIGTERM both arrive, and a second interrupt must
     # not cut short the first one's clean-up (marking the run KILLED and the trial interrupted).
     signal.signal(signal.SIGTERM, signal.SIG_IGN)

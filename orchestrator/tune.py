@@ -240,27 +240,13 @@ def open_study(target: Target, qs: QueueStorage, *, sampler: optuna.samplers.Bas
 
 
 # --------------------------------------------------------------------------- leases and retries
-def is_stale(t: FrozenTrial, *, host: str, grace_s: float, now: float | None = None) -> bool:
-    """A RUNNING trial whose worker is gone (see the module docstring)."""
-    if t.state != TrialState.RUNNING:
-        return False
-    attrs = t.user_attrs
-    now = time.time() if now is None else now
-    if A_PID not in attrs:  # between its ask and its first lease write
-        started = t.datetime_start.timestamp() if t.datetime_start else now
-        return now - started > grace_s
-    if attrs.get(A_HOST) == host:
-        return not q._pid_alive(int(attrs[A_PID]))
-    return now - float(attrs.get(A_BEAT, 0.0)) > grace_s
-
-
 def sweep(study: optuna.Study, *, qs: QueueStorage, host: str) -> list[int]:
     """Fail the trials of dead workers and enqueue one copy of each; returns the released numbers."""
     storage = study._storage
     fail_stale_native(study)  # PostgreSQL: Optuna's heartbeat check (a no-op on a journal file)
     trials = study.get_trials(deepcopy=False)
     for t in trials:
-        if t.state == TrialState.RUNNING and is_stale(t, host=host, grace_s=qs.grace_s):
+        if t.state == TrialState.RUNNING and q.is_stale(t, host=host, grace_s=qs.grace_s):
             try:
                 storage.set_trial_user_attr(t._trial_id, A_OUTCOME, RELEASED)
                 storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
@@ -342,7 +328,7 @@ def worker_main(spec: WorkerSpec) -> int:
         os.environ["MLFLOW_TRACKING_URI"] = spec.tracking_uri
     import signal
 
-    signal.signal(signal.SIGTERM, q._raise_interrupt)
+    signal.signal(signal.SIGTERM, q.raise_interrupt)
     import torch  # noqa: PLC0415  (after CUDA_VISIBLE_DEVICES)
 
     torch.set_num_threads(spec.threads)
@@ -373,7 +359,7 @@ def work(spec: WorkerSpec) -> int:
         waiting = any(t.state == TrialState.WAITING for t in trials)
         if not waiting and spec.n_trials is not None and budget_used(trials) >= spec.n_trials:
             # Budget handed out: stay while others run, so that a dead worker's trial is retried here.
-            if any(t.state == TrialState.RUNNING and not is_stale(t, host=host, grace_s=qs.grace_s) for t in trials):
+            if any(t.state == TrialState.RUNNING and not q.is_stale(t, host=host, grace_s=qs.grace_s) for t in trials):
                 time.sleep(spec.poll_s)
                 continue
             break
