@@ -65,6 +65,9 @@ class EvalConfig(_Strict):
     no_positive: Literal["exclude", "fail"] = "exclude"  # queries without positive: excluded / failures
     batch_size: int = Field(16, ge=1)
     select_metric: str = "recall@1"  # validation metric that picks the best checkpoint
+    # All per-run diagnostic PNGs (saliency, clusters, retrieval examples, t-SNE) at the end of a run;
+    # false keeps only those drawn from the descriptors (PR, Recall@N, similarity matrix).
+    diagnostics: bool = True
 
 
 class RunConfig(_Strict):

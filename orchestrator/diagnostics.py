@@ -1,8 +1,8 @@
 """Diagnostic PNGs of a trained run and of a study: computes the inputs of `orchestrator.plots`.
 
-For the run engineer (train.py / runner.py): call once at the end of a run, after the final
-evaluation, with the descriptors that evaluation already computed, then log `out_dir` as an
-artifact folder (e.g. artifact_path="plots")::
+Called once at the end of a run by `orchestrator.train.write_diagnostics` (test split, best
+checkpoint, the descriptors and retrieval that evaluation already computed); the runner logs the
+PNGs under the run's `plots/` artifacts. Direct use::
 
     from orchestrator.diagnostics import write_run_diagnostics
     paths = write_run_diagnostics(
@@ -56,6 +56,7 @@ RECALL_CURVE_MAX_N = 25  # Recall@N curve up to this N (or the database size)
 TOP_K_EXAMPLES = 5
 MAX_MATRIX_SIDE = 400  # the similarity matrix is strided down beyond this many rows/columns
 MAX_EMBEDDED = 1500  # t-SNE is O(n log n) but slow in absolute terms: stride beyond this many points
+TSNE_ITERATIONS = 500
 
 
 # --------------------------------------------------------------------------- small pure helpers
@@ -84,11 +85,19 @@ def embed_2d(*, descriptors: np.ndarray, method: Literal["tsne", "umap"], seed: 
         import umap  # optional dependency, checked by the caller
 
         return umap.UMAP(n_components=2, random_state=seed).fit_transform(x)
+    # imported only here: scikit-learn (with scipy.stats) takes ~1.5 s to load; threadpoolctl comes with it
     from sklearn.manifold import TSNE
+    from threadpoolctl import threadpool_limits
 
     # perplexity must stay below n; ~n/3 keeps tiny evaluation sets meaningful
     perplexity = float(min(30.0, max(2.0, (len(x) - 1) / 3)))
-    return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x)
+    # One OpenMP thread: at <= MAX_EMBEDDED points the parallel Barnes-Hut gradient gains nothing, and
+    # on a busy 2-core machine two threads measured 0.6 s -> 18 s for a tiny run's ~60 descriptors.
+    with threadpool_limits(limits=1, user_api="openmp"):
+        # 500 iterations (250 of them early exaggeration) instead of 1000: the layout of a few hundred
+        # descriptors is settled by then, and the fit is the costliest part after importing scikit-learn
+        return TSNE(n_components=2, perplexity=perplexity, init="pca", max_iter=TSNE_ITERATIONS,
+                    random_state=seed).fit_transform(x)
 
 
 def example_indices(*, count: int, total: int) -> list[int]:
@@ -159,8 +168,15 @@ def write_run_diagnostics(
     num_examples: int = 3,
     embedding: bool = True,
     seed: int = 0,
+    evaluated: evaluate.DirectionResult | None = None,
 ) -> dict[str, Path]:
-    """Write every per-run PNG into `out_dir`; returns {plot name: path}. See the module docstring."""
+    """Write every per-run PNG into `out_dir`; returns {plot name: path}. See the module docstring.
+
+    `evaluated`: the 2D->3D evaluation already made of these descriptors (`EvalResult.image_to_points`);
+    its first-positive ranks and PR curve are drawn as they are and only the example queries are
+    ranked again, instead of the whole split. `num_examples=0` and `embedding=False` leave only the
+    plots made from the descriptors (PR, Recall@N, similarity matrix).
+    """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     qd, dd = np.asarray(query_descriptors, np.float32), np.asarray(database_descriptors, np.float32)
@@ -173,19 +189,26 @@ def write_run_diagnostics(
         written[name] = plots.save_png(fig, out_dir / f"{name}.png")
 
     # The protocol's own functions (orchestrator.evaluate): same ranking, ties and PR definition as the metrics.
-    positives = evaluate.positive_sets(query_positions=qp, database_positions=dp, radius=positive_radius)
-    ret = evaluate.retrieve(queries=qd, database=dd, positives=positives, k=RECALL_CURVE_MAX_N)
-    ns = np.arange(1, ret.top_indices.shape[1] + 1)
-    recall = evaluate.recall_at(first_positive_rank=ret.first_positive_rank, ns=ns, no_positive=no_positive)
+    if evaluated is None:
+        positives = evaluate.positive_sets(query_positions=qp, database_positions=dp, radius=positive_radius)
+        top1 = evaluate.retrieve(queries=qd, database=dd, positives=positives, k=1)
+        ranks = top1.first_positive_rank
+        curve = evaluate.pr_curve(top1_similarity=top1.top_similarities[:, 0], top1_is_positive=ranks == 1,
+                                  has_positive=ranks > 0)
+    else:
+        ranks, curve = evaluated.records.first_positive_rank, evaluated.pr
+        if len(ranks) != len(qd):
+            raise ValueError(f"the evaluation has {len(ranks)} queries, the descriptors {len(qd)}")
+    # the first-positive rank is exact at any depth, so the curve needs no deeper retrieval
+    ns = np.arange(1, min(RECALL_CURVE_MAX_N, len(dd)) + 1)
+    recall = evaluate.recall_at(first_positive_rank=ranks, ns=ns, no_positive=no_positive)
     save("recall_curve", plots.recall_curve_figure(
-        ns=ns, recall=np.array([recall[int(n)] for n in ns]), title=f"Recall@N ({split.name})"))
+        ns=ns, recall=np.array([recall[int(n)] for n in ns]), title=f"Recall@N ({split.name}, 2D->3D)"))
 
-    curve = evaluate.pr_curve(top1_similarity=ret.top_similarities[:, 0], top1_is_positive=ret.first_positive_rank == 1,
-                              has_positive=ret.first_positive_rank > 0)
     # without the (recall 0, precision 1) anchor so that precision/recall/thresholds align
     save("pr_curve", plots.pr_curve_figure(
         precision=curve.precision[1:], recall=curve.recall[1:], thresholds=curve.thresholds,
-        average_precision=evaluate.average_precision(curve), title=f"Precision-recall at top-1 ({split.name})"))
+        average_precision=evaluate.average_precision(curve), title=f"Precision-recall at top-1 ({split.name}, 2D->3D)"))
 
     # strided so that a big evaluation set stays a readable (and cheap) picture
     qs = max(1, -(-len(qd) // MAX_MATRIX_SIDE))
@@ -195,6 +218,9 @@ def write_run_diagnostics(
 
     examples = example_indices(count=num_examples, total=len(qd))
     if examples:
+        # only the examples' top-k is needed: (E x M) similarities, not the split's (Q x M)
+        ret = evaluate.retrieve(queries=qd[examples], database=dd, k=TOP_K_EXAMPLES,
+                                positives=[np.zeros(0, np.int64)] * len(examples))
         written.update(_model_figures(model=model, split=split, examples=examples, top_indices=ret.top_indices,
                                       top_similarities=ret.top_similarities, query_positions=qp,
                                       database_positions=dp, positive_radius=positive_radius, out_dir=out_dir))
@@ -270,15 +296,15 @@ def _model_figures(
         points=points, centers=centers_np, assignment=[point_tokens(a, groups=groups) for a in pt_assign],
         clusters=pt_out.assignment.shape[-1], titles=sub_titles))
 
-    k = min(TOP_K_EXAMPLES, top_indices.shape[1])
+    k = top_indices.shape[1]
     for n, (qi, image) in enumerate(zip(examples, images, strict=True)):
-        top = top_indices[qi, :k]
+        top = top_indices[n]
         cand = []
         for j in top:
             item = split.database[int(j)]
             cand.append(submap_points(torch.as_tensor(item["neighborhoods"]), torch.as_tensor(item["centers"])))
         save(f"retrieval_{n}", plots.retrieval_figure(
-            query_image=image, candidates=cand, similarities=[float(v) for v in top_similarities[qi, :k]],
+            query_image=image, candidates=cand, similarities=[float(v) for v in top_similarities[n]],
             distances=[float(dist[n, j]) for j in top], positive_radius=positive_radius,
             title=f"query {qi} and its top-{k} submaps (green: within {positive_radius:g} m)"))
     return out

@@ -31,6 +31,7 @@ MAX_F1_COLOR = "tab:red"
 QUERY_MARKER = "o"
 DATABASE_MARKER = "^"
 DPI = 100  # pixel size of a saved PNG = figsize * DPI (the tests check it)
+PNG_COMPRESS_LEVEL = 1
 
 
 def _figure(
@@ -63,7 +64,8 @@ def save_png(fig: Figure, path: Path) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".png", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=DPI)
+            # zlib level 1: half the encoding time of the default 6 for ~25% bigger files (measured on a run's PNGs)
+            fig.savefig(fh, format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
         os.chmod(tmp, 0o644)  # mkstemp makes it private; a plot is for everyone who can read the run
         os.replace(tmp, path)
     except BaseException:

@@ -18,20 +18,21 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from orchestrator import tracking
 from orchestrator.config import RunConfig, config_hash, config_to_yaml, flatten_config
 from orchestrator.data.datasets import build_datasets
 from orchestrator.errors import StopRun, UserError
-from orchestrator.evaluate import EvalResult, recall_at
+from orchestrator.evaluate import EvalResult
 from orchestrator.train import (
+    Diagnostics,
     TrainingDiverged,
-    evaluate_model,
+    encode_normalised,
+    evaluate_encoded,
     load_checkpoint,
     read_run_id,
     resolve_precision,
     train,
+    write_diagnostics,
 )
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,8 @@ log = logging.getLogger(__name__)
 RUN_DIR_TAG = "i2ploc.run_dir"
 BEST_CHECKPOINT_ARTIFACT = "checkpoints/best.pt"
 EVALUATED_RUN_TAG = "i2ploc.evaluated_run"  # on an evaluation run: the training run it evaluated
+DIAGNOSTICS_ERROR_TAG = "i2ploc.diagnostics_error"  # why some diagnostic plots are missing
+PLOTS_ARTIFACT_DIR = "plots"
 
 
 @dataclass
@@ -82,8 +85,9 @@ def execute_run(
         if result.stop_reason:
             tracker.set_tags({tracking.STOP_REASON_TAG: result.stop_reason})
         if result.test is not None:
-            log_eval_artifacts(tracker, result.test, split="test", recall_ns=cfg.eval.recall_at,
-                                no_positive=cfg.eval.no_positive)
+            log_eval_artifacts(tracker, result.test, split="test")
+        if result.diagnostics is not None:
+            log_diagnostics(tracker, result.diagnostics)
         tracker.log_artifact(run_dir / "best.pt", artifact_path="checkpoints")
         tracker.terminate(status="FINISHED")
         return RunOutcome(run_id=tracker.run_id, status="FINISHED", metrics=result.metrics, error=None,
@@ -131,26 +135,18 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
     return tracker
 
 
-def log_eval_artifacts(tracker: tracking.RunTracker, result: EvalResult, *, split: str,
-                      recall_ns: tuple[int, ...], no_positive: str) -> None:
-    """Per-query CSVs (both directions), the PR curve and the recall@N curve of the 2D->3D direction."""
-    from orchestrator import plots  # matplotlib only where figures are made
-
+def log_eval_artifacts(tracker: tracking.RunTracker, result: EvalResult, *, split: str) -> None:
+    """Per-query CSVs of both directions (the plots come from `log_diagnostics`)."""
     tracking.log_file_text(tracker, text=result.image_to_points.records.to_csv(), name=f"{split}_queries_2d3d.csv")
     tracking.log_file_text(tracker, text=result.points_to_image.records.to_csv(), name=f"{split}_queries_3d2d.csv")
-    pr = result.image_to_points.pr
-    if len(pr.thresholds):
-        fig = plots.pr_curve_figure(precision=pr.precision[1:], recall=pr.recall[1:], thresholds=pr.thresholds,
-                                    average_precision=result.image_to_points.metrics["ap"],
-                                    title=f"{split}: precision-recall at top-1 (2D->3D)")
-        tracker.log_figure(fig, artifact_file=f"plots/{split}_pr_curve.png")
-    ranks = result.image_to_points.records.first_positive_rank
-    ns = np.arange(1, max(max(recall_ns), 25) + 1)
-    curve = recall_at(first_positive_rank=ranks, ns=ns.tolist(), no_positive=no_positive)
-    rec = np.array([curve[int(n)] for n in ns])
-    if np.isfinite(rec).all():
-        fig = plots.recall_curve_figure(ns=ns, recall=rec, title=f"{split}: Recall@N (2D->3D)")
-        tracker.log_figure(fig, artifact_file=f"plots/{split}_recall_at_n.png")
+
+
+def log_diagnostics(tracker: tracking.RunTracker, diagnostics: Diagnostics) -> None:
+    """The diagnostic PNGs (PR, Recall@N, similarity, saliency, clusters, retrieval, t-SNE) under plots/."""
+    for path in diagnostics.plots.values():
+        tracker.log_artifact(path, artifact_path=PLOTS_ARTIFACT_DIR)
+    if diagnostics.error:
+        tracker.set_tags({DIAGNOSTICS_ERROR_TAG: diagnostics.error})
 
 
 # ---------------------------------------------------------------- `i2ploc train --resume`, `i2ploc eval`
@@ -233,7 +229,9 @@ def evaluate_checkpoint(
     precision = resolve_precision(cfg.train.precision, device=dev)
     model = build_model(cfg.model).to(dev)
     model.load_state_dict(ckpt["model"])
-    result = evaluate_model(model=model, split=getattr(datasets, split), cfg=cfg, device=dev, precision=precision)
+    eval_split = getattr(datasets, split)
+    enc = encode_normalised(model=model, split=eval_split, cfg=cfg, device=dev, precision=precision)
+    result = evaluate_encoded(enc=enc, cfg=cfg)
     metrics = {f"{split}/{k}": float(v) for k, v in result.metrics.items()}
     tags = {"i2ploc.kind": "eval", "i2ploc.checkpoint": str(Path(checkpoint).resolve()), "i2ploc.split": split,
             "i2ploc.config_hash": config_hash(cfg), "i2ploc.data": cfg.data.path}
@@ -243,7 +241,10 @@ def evaluate_checkpoint(
     try:
         tracker.log_params({"checkpoint_epoch": ckpt.get("epoch"), "data.path": cfg.data.path, "split": split})
         tracker.log_metrics(metrics, step=int(ckpt.get("epoch", 0)))
-        log_eval_artifacts(tracker, result, split=split, recall_ns=cfg.eval.recall_at, no_positive=cfg.eval.no_positive)
+        log_eval_artifacts(tracker, result, split=split)
+        with tempfile.TemporaryDirectory(prefix="i2ploc-eval-plots-") as plot_dir:
+            log_diagnostics(tracker, write_diagnostics(model=model, split=eval_split, enc=enc, result=result, cfg=cfg,
+                                                       out_dir=Path(plot_dir)))
     except BaseException as err:
         tracker.terminate(status="FAILED", error=f"{type(err).__name__}: {err}")
         raise

@@ -3,7 +3,8 @@
 `train(...)` takes the resolved config, the datasets, a run folder and a tracker (MLflow or a
 null tracker) and returns the final metrics. It validates before training (epoch 0 = the
 untrained model) and after every epoch, keeps the best checkpoint by a validation metric, and
-evaluates the test split once, from the best checkpoint. Checkpoints are written atomically
+evaluates the test split once, from the best checkpoint, drawing the diagnostic plots of that
+evaluation into `run_dir/plots` (the runner logs them). Checkpoints are written atomically
 every epoch; when `run_dir/last.pt` exists the loop continues from it and, at an epoch
 boundary, reproduces the uninterrupted run exactly (same batches, same RNG draws).
 """
@@ -45,6 +46,7 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "i2ploc-checkpoint/1"
 LOSS_TERMS = ("total", "infonce", "euc", "hyp", "angle")
+DIAGNOSTIC_EXAMPLES = 3  # test queries shown with saliency, clusters and top-5 retrieval
 
 EpochCallback = Callable[[int, Mapping[str, float]], None]
 
@@ -247,16 +249,64 @@ def encode_split(*, model: SaliencyI2PLoc, split: Any, batch_size: int, device: 
     return {k: np.concatenate(v) if v else np.zeros((0, 2)) for k, v in out.items()}
 
 
-def evaluate_model(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
-                   ) -> evaluate.EvalResult:
+def encode_normalised(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
+                      ) -> dict[str, np.ndarray]:
+    """`encode_split` with unit-length descriptors: what evaluation and the diagnostics both take."""
     enc = encode_split(model=model, split=split, batch_size=cfg.eval.batch_size, device=device, precision=precision,
                        workers=cfg.data.workers)
     # Descriptors computed under bf16 are renormalised in fp32 so that cosine = dot product holds.
-    img = enc["img"] / np.maximum(np.linalg.norm(enc["img"], axis=1, keepdims=True), 1e-12)
-    pc = enc["pc"] / np.maximum(np.linalg.norm(enc["pc"], axis=1, keepdims=True), 1e-12)
-    return evaluate.evaluate_split(image_descriptors=img, image_positions=enc["img_pos"], point_descriptors=pc,
-                                   point_positions=enc["pc_pos"], radius=cfg.eval.positive_radius,
-                                   recall_ns=cfg.eval.recall_at, no_positive=cfg.eval.no_positive)
+    for key in ("img", "pc"):
+        enc[key] = enc[key] / np.maximum(np.linalg.norm(enc[key], axis=1, keepdims=True), 1e-12)
+    return enc
+
+
+def evaluate_encoded(*, enc: Mapping[str, np.ndarray], cfg: RunConfig) -> evaluate.EvalResult:
+    return evaluate.evaluate_split(image_descriptors=enc["img"], image_positions=enc["img_pos"],
+                                   point_descriptors=enc["pc"], point_positions=enc["pc_pos"],
+                                   radius=cfg.eval.positive_radius, recall_ns=cfg.eval.recall_at,
+                                   no_positive=cfg.eval.no_positive)
+
+
+def evaluate_model(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
+                   ) -> evaluate.EvalResult:
+    return evaluate_encoded(enc=encode_normalised(model=model, split=split, cfg=cfg, device=device,
+                                                  precision=precision), cfg=cfg)
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    plots: dict[str, Path]  # {plot name: PNG}, e.g. "pr_curve", "retrieval_0"
+    seconds: float  # rendering time (the overhead benchmark reads it)
+    error: str | None = None  # why rendering stopped early (the plots written until then are kept)
+
+
+def write_diagnostics(*, model: SaliencyI2PLoc, split: Any, enc: Mapping[str, np.ndarray],
+                      result: evaluate.EvalResult, cfg: RunConfig, out_dir: Path) -> Diagnostics:
+    """The per-run PNGs of an evaluated split from its descriptors and retrieval (nothing is encoded again).
+
+    A figure that fails to draw must not cost the run its trained model and metrics: the error is
+    logged with its traceback and returned, and the run carries on.
+    """
+    from orchestrator.diagnostics import write_run_diagnostics  # matplotlib only where figures are made
+
+    t0 = time.monotonic()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob("*.png"):  # an earlier attempt's (resume): only this model's plots get logged
+        stale.unlink()
+    full = cfg.eval.diagnostics
+    try:
+        written = write_run_diagnostics(
+            model=model, split=split, query_descriptors=enc["img"], database_descriptors=enc["pc"],
+            query_positions=enc["img_pos"], database_positions=enc["pc_pos"], out_dir=out_dir,
+            positive_radius=cfg.eval.positive_radius, no_positive=cfg.eval.no_positive,
+            num_examples=DIAGNOSTIC_EXAMPLES if full else 0, embedding=full, seed=cfg.train.seed, evaluated=result.image_to_points)
+        error = None
+    except Exception as err:
+        log.exception("diagnostic plots of the %s split failed", getattr(split, "name", "?"))
+        error = f"{type(err).__name__}: {err}"
+        # what was written before the failure is still worth keeping
+        written = {p.stem: p for p in sorted(out_dir.glob("*.png"))}
+    return Diagnostics(plots=written, seconds=time.monotonic() - t0, error=error)
 
 
 def prefixed(metrics: Mapping[str, float], prefix: str) -> dict[str, float]:
@@ -274,6 +324,7 @@ class TrainResult:
     stop_reason: str | None = None  # "max_minutes" when the budget ended training
     test: evaluate.EvalResult | None = None
     history: list[dict[str, float]] = field(default_factory=list)  # val metrics per epoch, epoch 0 first
+    diagnostics: Diagnostics | None = None  # the test split's PNGs (under run_dir/plots)
 
 
 def _loader(ds: Dataset, *, batch_size: int, shuffle: bool, seed: int, workers: int, drop_last: bool = False
@@ -422,10 +473,12 @@ def train(
     epochs_done = int(load_checkpoint(last_path)["epoch"])
     best = torch.load(best_path, map_location="cpu", weights_only=True)
     model.load_state_dict(best["model"])
-    test = evaluate_model(model=model, split=datasets.test, cfg=cfg, device=dev, precision=precision)
+    enc = encode_normalised(model=model, split=datasets.test, cfg=cfg, device=dev, precision=precision)
+    test = evaluate_encoded(enc=enc, cfg=cfg)
+    diag = write_diagnostics(model=model, split=datasets.test, enc=enc, result=test, cfg=cfg, out_dir=run_dir / "plots")
     final = {**dict(best["metrics"]), **prefixed(test.metrics, "test"), "best_epoch": float(best_epoch)}
     return TrainResult(metrics=final, best_epoch=best_epoch, epochs_done=epochs_done, stop_reason=stop_reason,
-                       test=test, history=history)
+                       test=test, history=history, diagnostics=diag)
 
 
 def _epoch_line(epoch: int, metrics: Mapping[str, float], *, quiet: bool) -> None:

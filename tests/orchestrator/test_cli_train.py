@@ -53,7 +53,7 @@ def test_train_then_eval_links_the_evaluation_run(tmp_path: Path, tmp_path_facto
     run_dir = tmp_path / "run"
     res = CliRunner().invoke(app, ["train", "--preset", "tiny", "--data", str(world), "--quiet", "--experiment", "cli-train", "--run-dir",
                                    str(run_dir), "--set", "train.epochs=1", "--set", "train.batch_size=8",
-                                   "--set", "data.num_points=1024"])
+                                   "--set", "data.num_points=1024", "--set", "eval.diagnostics=false"])
     assert res.exit_code == 0, res.output
     assert "test 2D->3D" in res.output and "R@1" in res.output
     (train_run,) = tracking.find_runs(experiment="cli-train")
@@ -66,3 +66,6 @@ def test_train_then_eval_links_the_evaluation_run(tmp_path: Path, tmp_path_facto
     # The same checkpoint on the same split gives the training run's own best validation numbers.
     assert evals[0].metrics["val/recall@1"] == pytest.approx(train_run.metrics["best/val/recall@1"])
     assert "val 2D->3D" in res.output
+    # the evaluation run draws its own plots (the checkpoint's config: only those from the descriptors)
+    assert sorted(tracking.list_artifacts(evals[0].run_id, "plots")) == [
+        "plots/pr_curve.png", "plots/recall_curve.png", "plots/similarity_matrix.png"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from matplotlib.image import imread
 from train_world import tiny_world
 
 from models.i2ploc import build_model
-from orchestrator import diagnostics
+from orchestrator import diagnostics, evaluate
 from orchestrator.config import resolve_config
 from orchestrator.data.datasets import build_datasets
 from orchestrator.train import encode_split
@@ -55,6 +56,27 @@ def test_no_saliency_plots_when_attn_is_off(world: Path, tmp_path: Path) -> None
                                               embedding=False, **desc)
     assert "image_saliency" not in paths and "point_saliency" not in paths
     assert {"image_clusters", "point_clusters", "retrieval_0"} <= set(paths)
+
+
+def test_the_evaluation_s_retrieval_draws_the_same_curves(world: Path, tmp_path: Path) -> None:
+    # The run hands over its evaluation instead of a second retrieval: the pictures must not change.
+    model, split, desc = _inputs(world)
+    result = evaluate.evaluate_direction(query_descriptors=desc["query_descriptors"],
+                                         query_positions=desc["query_positions"],
+                                         database_descriptors=desc["database_descriptors"],
+                                         database_positions=desc["database_positions"], radius=20.0)
+    own = diagnostics.write_run_diagnostics(model=model, split=split, out_dir=tmp_path / "own", num_examples=0,
+                                            embedding=False, **desc)
+    reused = diagnostics.write_run_diagnostics(model=model, split=split, out_dir=tmp_path / "reused", num_examples=0,
+                                               embedding=False, evaluated=result, **desc)
+    assert set(own) == set(reused) == {"recall_curve", "pr_curve", "similarity_matrix"}
+    for name in own:
+        np.testing.assert_array_equal(imread(own[name]), imread(reused[name]), err_msg=name)
+    short = dataclasses.replace(result, records=dataclasses.replace(
+        result.records, first_positive_rank=result.records.first_positive_rank[:-1]))
+    with pytest.raises(ValueError, match="queries"):
+        diagnostics.write_run_diagnostics(model=model, split=split, out_dir=tmp_path / "bad", num_examples=0,
+                                          embedding=False, evaluated=short, **desc)
 
 
 def test_mismatched_inputs_are_rejected(world: Path, tmp_path: Path) -> None:

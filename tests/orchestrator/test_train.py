@@ -7,12 +7,13 @@ from pathlib import Path
 import pytest
 import torch
 import train_world
+from matplotlib.image import imread
 from train_world import tiny_world
 
 from orchestrator import tracking
 from orchestrator.config import resolve_config
 from orchestrator.errors import StopRun
-from orchestrator.runner import execute_run
+from orchestrator.runner import DIAGNOSTICS_ERROR_TAG, execute_run
 from orchestrator.train import lr_at, rng_state, set_rng_state
 
 
@@ -59,12 +60,32 @@ def test_loss_falls_val_recall_rises_and_everything_is_tracked(memo_world: Path,
     assert info.metrics["best/val/recall@1"] == out.metrics["val/recall@1"]
     assert info.metrics["test/recall@1"] == out.metrics["test/recall@1"]
     assert {"train/loss", "train/infonce", "train/lr_image", "train/samples_per_s"} <= set(info.metrics)
-    arts = set(tracking.list_artifacts(out.run_id)) | set(tracking.list_artifacts(out.run_id, "plots"))
-    assert {"config.yaml", "checkpoints", "test_queries_2d3d.csv", "plots/test_pr_curve.png",
-            "plots/test_recall_at_n.png"} <= arts
+    arts = set(tracking.list_artifacts(out.run_id))
+    assert {"config.yaml", "checkpoints", "test_queries_2d3d.csv", "plots"} <= arts
+    _assert_diagnostic_plots(out.run_id, tmp_path / "artifacts")
+    assert DIAGNOSTICS_ERROR_TAG not in info.tags
     best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
     assert out.metrics["val/recall@1"] == pytest.approx(max(v for _, v in r1))
     assert best["epoch"] == out.metrics["best_epoch"]
+
+
+# Every per-run diagnostic of the test split (the tiny preset has saliency on; 3 retrieval examples).
+DIAGNOSTIC_PLOTS = {"pr_curve", "recall_curve", "similarity_matrix", "image_saliency", "point_saliency",
+                    "image_clusters", "point_clusters", "retrieval_0", "retrieval_1", "retrieval_2", "embedding_tsne"}
+
+
+def _assert_diagnostic_plots(run_id: str, dst: Path) -> None:
+    names = tracking.list_artifacts(run_id, "plots")
+    stems = [Path(n).stem for n in names]
+    assert all(n.endswith(".png") for n in names), names
+    assert DIAGNOSTIC_PLOTS <= set(stems), sorted(stems)
+    # one PR and one Recall@N plot: drawn in one place only
+    assert sum("pr_curve" in s for s in stems) == 1 and sum("recall" in s for s in stems) == 1, sorted(stems)
+    folder = tracking.download_artifact(run_id, "plots", dst=dst)
+    for stem in DIAGNOSTIC_PLOTS:
+        pixels = imread(folder / f"{stem}.png")  # decodes: a real PNG
+        assert pixels.shape[0] > 100 and pixels.shape[1] > 100, stem
+        assert pixels[..., :3].std() > 0.02, f"{stem}.png looks blank"
 
 
 def test_nan_loss_fails_the_run_with_step_and_terms(world: Path, tmp_path: Path):
@@ -89,9 +110,12 @@ def test_stop_run_from_the_callback_sets_status_and_reason(world: Path, tmp_path
 
 
 def test_resume_after_ctrl_c_reproduces_the_uninterrupted_run(world: Path, tmp_path: Path):
-    cfg = _cfg(world, **{"train.epochs": 2})
+    # eval.diagnostics off: only the plots drawn from the descriptors (and a faster test)
+    cfg = _cfg(world, **{"train.epochs": 2, "eval.diagnostics": False})
     full = execute_run(cfg, run_dir=tmp_path / "full", experiment="test-train", run_name="full")
     assert full.status == "FINISHED", full.error
+    assert sorted(tracking.list_artifacts(full.run_id, "plots")) == [
+        "plots/pr_curve.png", "plots/recall_curve.png", "plots/similarity_matrix.png"]
 
     def interrupt(epoch, metrics):
         if epoch == 1:
