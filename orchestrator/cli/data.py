@@ -64,6 +64,8 @@ SplitOpt = Annotated[
                                  "Default: the paper's split."),
 ]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace an existing prepared dataset in --out.")]
+WorkersOpt = Annotated[int | None, typer.Option("--workers", "-w", min=0, help="Processes preparing sequences side by "
+                                                "side (default: one per available CPU; 0 or 1: one process).")]
 
 
 def _parse_splits(items: list[str] | None) -> dict[str, str] | None:
@@ -103,6 +105,7 @@ def prepare_kitti360_cmd(
     height: Annotated[int | None, typer.Option("--height", min=1, help="Stored image height (width follows: "
                                                                        "2 x height for panoramas).")] = None,
     overwrite: OverwriteOpt = False,
+    workers: WorkersOpt = None,
 ) -> None:
     """KITTI-360 (or `data synth`'s raw/ tree): panoramas, 40 x 40 m submaps, query/database every 3 m."""
     from orchestrator.data.prepare import prepare_kitti360
@@ -117,7 +120,7 @@ def prepare_kitti360_cmd(
             raise UserError("--height applies to panoramas; perspective images keep the camera's size")
         size = (height, 2 * height)
     report = prepare_kitti360(root=root, out=out, panorama=mode, splits=_parse_splits(split), image_size=size,
-                              overwrite=overwrite)
+                              overwrite=overwrite, workers=workers)
     stdout_console.print(prepare_table(report))
 
 
@@ -127,11 +130,12 @@ def prepare_kitti_cmd(
     out: PreparedOutOpt,
     split: SplitOpt = None,
     overwrite: OverwriteOpt = False,
+    workers: WorkersOpt = None,
 ) -> None:
     """KITTI odometry: image_2 queries, raw Velodyne scans as the database, Tr from calib.txt."""
     from orchestrator.data.prepare import prepare_kitti
 
-    report = prepare_kitti(root=root, out=out, splits=_parse_splits(split), overwrite=overwrite)
+    report = prepare_kitti(root=root, out=out, splits=_parse_splits(split), overwrite=overwrite, workers=workers)
     stdout_console.print(prepare_table(report))
 
 

@@ -6,26 +6,32 @@ Everything is written into a temporary folder first and moved into place at the 
 _AtomicDir), so an error (a DataError naming the file) leaves nothing half-written. Frames
 lacking a pose, a scan or an image are left out and listed in dataset.yaml `skipped` with the
 reason; a malformed file is an error, not a skip.
+
+Sequences are independent, so each is prepared by its own job (`workers` spawned processes,
+each writing its sequence folder into the staging folder); the parent lists the frames, gathers
+the index rows and skips in sequence order and writes dataset.yaml, so the bytes do not depend
+on `workers`.
 """
 
 from __future__ import annotations
 
 import csv
 import logging
+import multiprocessing
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import cv2
 import numpy as np
 import yaml
 
 from orchestrator.data import kitti, kitti360
-from orchestrator.data.datasets import FORMAT, SPLITS
 from orchestrator.data.splits import assign_roles
 from orchestrator.data.stitch import FISHEYE_NAMES, rig_stitch_maps, stitch
 from orchestrator.data.submaps import SubmapParams, build_submaps
@@ -88,6 +94,8 @@ def _kitti360_split(name: str, *, splits: Mapping[str, str] | None, all_names: l
 
 
 def _check_splits(splits: Mapping[str, str] | None, *, names: list[str], root: Path) -> None:
+    from orchestrator.data.datasets import SPLITS  # not at the top: see _finish
+
     known = set(names) | {_sequence_number(n) for n in names}
     for name, split in (splits or {}).items():
         if split not in SPLITS:
@@ -164,10 +172,58 @@ class _AtomicDir:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
+_Job = TypeVar("_Job")
+_Result = TypeVar("_Result")
+
+
+def default_workers() -> int:
+    """The CPUs this process may run on (cgroup/affinity aware, unlike os.cpu_count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _init_worker(level: int, threads: int) -> None:
+    # A spawned worker starts without the parent's logging set-up; keep its level so the
+    # warnings of a sequence (e.g. no ground plane found) still reach the terminal.
+    import open3d as o3d
+
+    from orchestrator.log import setup_logging
+
+    setup_logging(quiet=level >= logging.WARNING, verbose=level <= logging.DEBUG)
+    o3d.utility.set_max_threads(threads)  # the workers share the CPUs: no oversubscription
+
+
+def _run_jobs(fn: Callable[[_Job], _Result], jobs: Sequence[_Job], *, workers: int | None) -> list[_Result]:
+    """fn over jobs, in order: in this process for workers 0/1 (or one job), else in a spawn pool.
+
+    An error in a job (a DataError naming a file) is re-raised here as it is; the jobs still
+    running are waited for, the pending ones cancelled, so that the caller's staging folder can
+    be removed with no worker writing into it any more.
+    """
+    n = min(len(jobs), default_workers() if workers is None else max(workers, 1))
+    if n <= 1:
+        return [fn(job) for job in jobs]
+    # spawn, not fork: open3d's thread pool may already be running in this process.
+    ctx = multiprocessing.get_context("spawn")
+    level = logging.getLogger().getEffectiveLevel()
+    threads = max(1, default_workers() // n)
+    with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker,
+                             initargs=(level, threads)) as pool:
+        futures = [pool.submit(fn, job) for job in jobs]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
 def _finish(
     *, staging: _AtomicDir, source: str, image_size: tuple[int, int], sequences: list[_Sequence],
     skipped: list[dict[str, Any]],
 ) -> PrepareReport:
+    # Imported here, not at the top: datasets pulls in torch, which the spawned sequence workers
+    # (importing this module) do not need and would each spend seconds loading.
+    from orchestrator.data.datasets import FORMAT
+
     kept = [s for s in sequences if s.rows]
     if not kept:
         reasons = "; ".join(sorted({str(s.get("reason")) for s in skipped})[:3]) or "no sequences"
@@ -190,34 +246,71 @@ def _finish(
     return PrepareReport(out=staging.out, sequences=summary, skipped=skipped)
 
 
+@dataclass
+class _SequenceResult:
+    """What a sequence's job hands back to the parent: its index rows and the frames it dropped."""
+
+    rows: list[dict[str, Any]]
+    skipped: list[dict[str, Any]]
+
+
 def _write_sequence(
-    *, staging: _AtomicDir, seq: _Sequence, frames: list[int], positions: dict[int, np.ndarray],
-    image_of: Callable[[int], np.ndarray], submaps: Iterator[tuple[int, np.ndarray]], skipped: list[dict[str, Any]],
-) -> None:
-    """Write images + submaps of `frames` (travel order) and the rows of the index (roles by 3 m of travel)."""
-    base = staging.tmp / seq.name
+    *, folder: Path, name: str, frames: list[int], positions: dict[int, np.ndarray],
+    image_of: Callable[[int], np.ndarray], submaps: Iterator[tuple[int, np.ndarray]],
+) -> _SequenceResult:
+    """Write images + submaps of `frames` (travel order) into folder/<name> -> the rows of the
+    index (roles by 3 m of travel) and the frames skipped for an empty submap."""
+    base = folder / name
     (base / "images").mkdir(parents=True)
     (base / "submaps").mkdir()
     wanted = set(frames)
     written: list[int] = []
+    skipped: list[dict[str, Any]] = []
     for frame, submap in submaps:
         if frame not in wanted:
             continue  # a scan that only contributes to the map (it has no image)
         if len(submap) == 0:
-            skipped.append({"sequence": seq.name, "frame": frame, "reason": "empty submap (no map point within 20 m)"})
+            skipped.append({"sequence": name, "frame": frame, "reason": "empty submap (no map point within 20 m)"})
             continue
         submap.astype(np.float32).tofile(base / "submaps" / f"{frame:010d}.bin")
         _write_png(base / "images" / f"{frame:010d}.png", image_of(frame))
         written.append(frame)
     if not written:
-        return
+        return _SequenceResult(rows=[], skipped=skipped)
     roles = assign_roles(positions=np.stack([positions[f] for f in written]))
-    for frame, role in zip(written, roles, strict=True):
-        seq.rows.append({
-            "frame": frame, "east": float(positions[frame][0]), "north": float(positions[frame][1]), "role": role,
-            "image": f"{seq.name}/images/{frame:010d}.png", "submap": f"{seq.name}/submaps/{frame:010d}.bin",
-        })
-    log.info("%s (%s): %d frames, %d queries", seq.name, seq.split, len(written), roles.count("query"))
+    rows = [{
+        "frame": frame, "east": float(positions[frame][0]), "north": float(positions[frame][1]), "role": role,
+        "image": f"{name}/images/{frame:010d}.png", "submap": f"{name}/submaps/{frame:010d}.bin",
+    } for frame, role in zip(written, roles, strict=True)]
+    return _SequenceResult(rows=rows, skipped=skipped)
+
+
+@dataclass
+class _Planned:
+    """A sequence as the parent lists it: what it skipped while listing, and its job (if any frame is left)."""
+
+    seq: _Sequence
+    skipped: list[dict[str, Any]]
+    job: Any = None
+
+
+def _gather(planned: list[_Planned], *, fn: Callable[[Any], _SequenceResult], workers: int | None,
+            skipped: list[dict[str, Any]]) -> list[_Sequence]:
+    """Run the jobs of `planned`, then fill rows and `skipped` in sequence order (as a single
+    process would: a sequence's listing skips, then its empty submaps)."""
+    with_job = [p for p in planned if p.job is not None]
+    results = dict(zip((id(p) for p in with_job), _run_jobs(fn, [p.job for p in with_job], workers=workers),
+                       strict=True))
+    for p in planned:
+        skipped.extend(p.skipped)
+        result = results.get(id(p))
+        if result is None:
+            continue
+        p.seq.rows.extend(result.rows)
+        skipped.extend(result.skipped)
+        log.info("%s (%s): %d frames, %d queries", p.seq.name, p.seq.split, len(result.rows),
+                 sum(r["role"] == "query" for r in result.rows))
+    return [p.seq for p in planned]
 
 
 # --------------------------------------------------------------------------- KITTI-360
@@ -272,6 +365,7 @@ def prepare_kitti360(
     image_size: tuple[int, int] | None = None,
     overwrite: bool = False,
     params: SubmapParams | None = None,
+    workers: int | None = None,
 ) -> PrepareReport:
     """KITTI-360 tree at `root` -> prepared dataset at `out`.
 
@@ -281,6 +375,8 @@ def prepare_kitti360(
     images; None = 512 x 1024 for stitched panoramas, the files' own size otherwise.
     splits: sequence (full name or 4-digit number) -> train/val/test; only those are prepared.
     None = the paper's mapping (KITTI360_SPLITS) for real data, by position for synthetic roots.
+    workers: processes preparing sequences side by side (None: one per available CPU; 0 or 1:
+    all in this process); the output does not depend on it.
     """
     params = params or SubmapParams()
     layout = kitti360.Kitti360Layout(root=Path(root))
@@ -296,18 +392,17 @@ def prepare_kitti360(
 
     staging = _AtomicDir(out=Path(out), overwrite=overwrite)
     try:
-        skipped: list[dict[str, Any]] = []
-        sequences: list[_Sequence] = []
+        planned: list[_Planned] = []
         for name in names:
             split = _kitti360_split(name, splits=splits, all_names=names, synthetic=source == "synthetic")
             if split is None:
                 log.info("%s: not in the given splits, left out", name)
                 continue
-            seq = _Sequence(name=name, split=split)
-            sequences.append(seq)
+            item = _Planned(seq=_Sequence(name=name, split=split), skipped=[])
+            planned.append(item)
             pose_file = layout.poses(name)
             if not pose_file.is_file():
-                skipped.append({"sequence": name, "reason": f"no poses file ({pose_file.relative_to(layout.root)})"})
+                item.skipped.append({"sequence": name, "reason": f"no poses file ({pose_file.relative_to(layout.root)})"})
                 continue
             poses = kitti360.read_poses(path=pose_file)
             scans = set(kitti360.frames_in(folder=layout.velodyne_dir(name), suffix=".bin"))
@@ -318,30 +413,53 @@ def prepare_kitti360(
                 missing = [what for what, ok in (("pose", f in poses), ("scan", f in scans)) if not ok]
                 missing += [f"image {p.relative_to(layout.root)}" for p in images.paths(name, f) if not p.is_file()]
                 if missing:
-                    skipped.append({"sequence": name, "frame": f, "reason": "no " + ", no ".join(missing)})
+                    item.skipped.append({"sequence": name, "frame": f, "reason": "no " + ", no ".join(missing)})
                 else:
                     frames.append(f)
             if not frames:
                 continue
+            if images.mode == "rendered" and images.input_size is None:
+                # The first panorama fixes the size every later one must have; read it here, so
+                # that each job (in its own process) checks against the same size.
+                images.load(name, frames[0])
             # Every posed scan builds the map, also those without an image.
-            map_scans = (
-                (f, kitti360.read_velodyne(path=layout.velodyne(name, f)),
-                 kitti360.velo_to_world(pose=poses[f], cam_to_pose=cam_to_pose["image_00"], cam_to_velo=cam_to_velo))
-                for f in sorted(scans & poses.keys())
-            )
-            _write_sequence(
-                staging=staging, seq=seq, frames=frames,
+            item.job = _Kitti360Job(
+                folder=staging.tmp, name=name, frames=frames, images=images, params=params,
+                velo_to_world={f: kitti360.velo_to_world(pose=poses[f], cam_to_pose=cam_to_pose["image_00"],
+                                                         cam_to_velo=cam_to_velo)
+                               for f in sorted(scans & poses.keys())},
                 positions={f: poses[f][:2, 3] for f in frames},  # world (x, y) of the IMU: east, north
-                image_of=lambda f, name=name: images.load(name, f),
-                submaps=build_submaps(scans=map_scans, params=params), skipped=skipped,
             )
         if images.out_size is None:
             raise DataError(f"{root}: no panorama found under {kitti360.PANORAMA_DIR}")
+        skipped: list[dict[str, Any]] = []
+        sequences = _gather(planned, fn=_prepare_kitti360_sequence, workers=workers, skipped=skipped)
         return _finish(staging=staging, source=source, image_size=images.out_size, sequences=sequences,
                        skipped=skipped)
     except BaseException:
         staging.abort()
         raise
+
+
+@dataclass(frozen=True)
+class _Kitti360Job:
+    """One sequence's work, picklable for a spawned worker."""
+
+    folder: Path  # the staging folder; the job writes folder/<name>
+    name: str
+    frames: list[int]  # frames with a pose, a scan and an image, in travel order
+    images: _Kitti360Images
+    params: SubmapParams
+    velo_to_world: dict[int, np.ndarray]  # every posed scan (they all build the map), in frame order
+    positions: dict[int, np.ndarray]
+
+
+def _prepare_kitti360_sequence(job: _Kitti360Job) -> _SequenceResult:
+    layout = job.images.layout
+    map_scans = ((f, kitti360.read_velodyne(path=layout.velodyne(job.name, f)), T) for f, T in job.velo_to_world.items())
+    return _write_sequence(folder=job.folder, name=job.name, frames=job.frames, positions=job.positions,
+                           image_of=lambda f: job.images.load(job.name, f),
+                           submaps=build_submaps(scans=map_scans, params=job.params))
 
 
 def _source_of(root: Path) -> str:
@@ -359,64 +477,92 @@ def prepare_kitti(
     splits: Mapping[str, str] | None = None,
     image_size: tuple[int, int] | None = KITTI_IMAGE_SIZE,
     overwrite: bool = False,
+    workers: int | None = None,
 ) -> PrepareReport:
     """KITTI odometry at `root` -> prepared dataset: image_2 as images, each raw Velodyne scan as
     its frame's "submap" (the paper's protocol uses raw frames), planar (x, z) of the Velodyne in
-    the first camera frame. Sequences without poses (11-21) are left out and reported."""
+    the first camera frame. Sequences without poses (11-21) are left out and reported.
+    workers: processes preparing sequences side by side (None: one per available CPU; 0 or 1:
+    all in this process)."""
     layout = kitti.KittiLayout(root=Path(root))
     names = layout.sequences()
     _check_splits(splits, names=names, root=layout.root)
     mapping = dict(KITTI_SPLITS if splits is None else splits)
     staging = _AtomicDir(out=Path(out), overwrite=overwrite)
     try:
-        skipped: list[dict[str, Any]] = []
-        sequences: list[_Sequence] = []
-        first_size: list[tuple[int, int]] = []
+        planned: list[_Planned] = []
+        size = image_size
         for name in names:
             split = mapping.get(name)
             if split is None:
                 log.info("%s: not in the splits, left out", name)
                 continue
             if not layout.poses(name).is_file():
-                skipped.append({"sequence": name, "reason": f"no poses file (poses/{name}.txt)"})
+                planned.append(_Planned(seq=_Sequence(name=name, split=split), skipped=[
+                    {"sequence": name, "reason": f"no poses file (poses/{name}.txt)"}]))
                 continue
             calib = kitti.read_calib(path=layout.calib(name))
             poses = kitti.read_poses(path=layout.poses(name))
             # Velodyne origin in the first camera frame: T_cam0(0)<-cam0(i) . inv(Tr) . 0.
             velo_origin = poses @ np.linalg.inv(calib["Tr"])
             positions_all = kitti.planar_positions(poses=velo_origin)
-            seq = _Sequence(name=name, split=split)
-            sequences.append(seq)
+            item = _Planned(seq=_Sequence(name=name, split=split), skipped=[])
+            planned.append(item)
             scans = set(kitti360.frames_in(folder=layout.velodyne(name, 0).parent, suffix=".bin"))
             images = set(kitti360.frames_in(folder=layout.image(name, 0).parent, suffix=".png"))
             frames = []
             for f in sorted(scans | images):
                 missing = [w for w, ok in (("pose", f < len(poses)), ("scan", f in scans), ("image", f in images)) if not ok]
                 if missing:
-                    skipped.append({"sequence": name, "frame": f, "reason": "no " + ", no ".join(missing)})
+                    item.skipped.append({"sequence": name, "frame": f, "reason": "no " + ", no ".join(missing)})
                 else:
                     frames.append(f)
-
-            def image_of(f: int, name: str = name) -> np.ndarray:
-                img = kitti360.read_image(path=layout.image(name, f))
-                if not first_size:
-                    first_size.append(img.shape[:2])
-                # Sequences differ by a few pixels, so without a target size all must match the first.
-                if image_size is None and img.shape[:2] != first_size[0]:
-                    raise DataError(f"{layout.image(name, f)}: image is {img.shape[0]}x{img.shape[1]}, "
-                                    f"earlier images are {first_size[0][0]}x{first_size[0][1]} (give an image size)")
-                return _resize(img, image_size)
-
-            def raw_scans(name: str = name, frames: list[int] = frames) -> Iterator[tuple[int, np.ndarray]]:
-                for f in frames:
-                    yield f, kitti360.read_velodyne(path=layout.velodyne(name, f))
-
-            _write_sequence(staging=staging, seq=seq, frames=frames, positions={f: positions_all[f] for f in frames},
-                            image_of=image_of, submaps=raw_scans(), skipped=skipped)
-        size = image_size or (first_size[0] if first_size else None)
+            if not frames:
+                continue
+            if size is None:
+                # Sequences differ by a few pixels, so without a target size all must match the
+                # first image; it is read here so that every job checks against the same size.
+                size = kitti360.read_image(path=layout.image(name, frames[0])).shape[:2]
+            item.job = _KittiJob(folder=staging.tmp, layout=layout, name=name, frames=frames,
+                                 positions={f: positions_all[f] for f in frames}, size=size,
+                                 resize=image_size is not None)
         if size is None:
             raise DataError(f"{root}: no frame has a pose, a scan and an image")
+        skipped: list[dict[str, Any]] = []
+        sequences = _gather(planned, fn=_prepare_kitti_sequence, workers=workers, skipped=skipped)
         return _finish(staging=staging, source="kitti", image_size=size, sequences=sequences, skipped=skipped)
     except BaseException:
         staging.abort()
         raise
+
+
+@dataclass(frozen=True)
+class _KittiJob:
+    """One KITTI sequence's work, picklable for a spawned worker."""
+
+    folder: Path
+    layout: kitti.KittiLayout
+    name: str
+    frames: list[int]
+    positions: dict[int, np.ndarray]
+    size: tuple[int, int]  # the stored size
+    resize: bool  # False: every image must already have `size` (no target size was given)
+
+
+def _prepare_kitti_sequence(job: _KittiJob) -> _SequenceResult:
+    def image_of(f: int) -> np.ndarray:
+        path = job.layout.image(job.name, f)
+        img = kitti360.read_image(path=path)
+        if job.resize:
+            return _resize(img, job.size)
+        if img.shape[:2] != tuple(job.size):
+            raise DataError(f"{path}: image is {img.shape[0]}x{img.shape[1]}, "
+                            f"earlier images are {job.size[0]}x{job.size[1]} (give an image size)")
+        return img
+
+    def raw_scans() -> Iterator[tuple[int, np.ndarray]]:
+        for f in job.frames:
+            yield f, kitti360.read_velodyne(path=job.layout.velodyne(job.name, f))
+
+    return _write_sequence(folder=job.folder, name=job.name, frames=job.frames, positions=job.positions,
+                           image_of=image_of, submaps=raw_scans())

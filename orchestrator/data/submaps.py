@@ -59,6 +59,19 @@ def _array(pc: o3d.geometry.PointCloud) -> np.ndarray:
     return np.hstack([xyz, inten]).astype(np.float32)
 
 
+def _segment_plane(cloud: o3d.geometry.PointCloud, *, params: SubmapParams) -> tuple[list[float], list[int]]:
+    """open3d's RANSAC on one thread: with several (TBB) threads the draws from the seeded
+    generator interleave by scheduling, so the plane found (and every byte downstream) would
+    change from run to run and with the number of processes preparing in parallel."""
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        return cloud.segment_plane(distance_threshold=params.ground_distance, ransac_n=3,
+                                   num_iterations=params.ransac_iterations)
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
 def remove_ground(*, points: np.ndarray, params: SubmapParams = SubmapParams(), seed: int = 0) -> GroundResult:
     """RANSAC ground plane in sensor coordinates (z up). The plane is accepted only when |n_z| (of
     the unit normal, sign-free: RANSAC returns either orientation) is within `ground_max_tilt_deg`
@@ -70,9 +83,7 @@ def remove_ground(*, points: np.ndarray, params: SubmapParams = SubmapParams(), 
     for attempt in range(params.ground_tries):
         if len(candidates) < 3:
             break
-        model, inliers = _cloud(points[candidates]).segment_plane(
-            distance_threshold=params.ground_distance, ransac_n=3, num_iterations=params.ransac_iterations
-        )
+        model, inliers = _segment_plane(_cloud(points[candidates]), params=params)
         model = np.asarray(model, dtype=np.float64)
         model = model / np.linalg.norm(model[:3])
         if model[2] < 0:

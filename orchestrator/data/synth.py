@@ -795,8 +795,8 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
     prepared dataset in `out` (last two sequences = val, test).
 
     out/raw appears only complete: it is built under a temporary name beside it and renamed.
-    `workers` = processes rendering chunks of CHUNK_FRAMES frames (0: one per core); the output
-    does not depend on it. Raises UserError on bad arguments or an existing out/raw
+    `workers` = processes rendering chunks of CHUNK_FRAMES frames and then preparing sequences
+    (0: one per core; 1: all in this process); the output does not depend on it. Raises UserError on bad arguments or an existing out/raw
     without `overwrite`.
     """
     if preset not in RENDER_PRESETS:
@@ -854,7 +854,8 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
         shutil.rmtree(partial, ignore_errors=True)
         raise
     if prepare:
-        _prepare(raw=raw, out=out, panorama=panorama, splits=splits, overwrite=overwrite)
+        # workers 0 (one per core) means the same for preparing: None = one per available CPU.
+        _prepare(raw=raw, out=out, panorama=panorama, splits=splits, overwrite=overwrite, workers=workers or None)
     return SynthSummary(out=out, raw=raw, preset=preset, seed=seed, sequences=summaries, splits=splits,
                         prepared=prepare, seconds=time.perf_counter() - start, raw_bytes=_tree_bytes(raw))
 
@@ -864,8 +865,9 @@ def _log_chunk(chunk: _Chunk, frames: int) -> None:
              frames)
 
 
-def _prepare(*, raw: Path, out: Path, panorama: str, splits: dict[str, str], overwrite: bool) -> None:
+def _prepare(*, raw: Path, out: Path, panorama: str, splits: dict[str, str], overwrite: bool,
+             workers: int | None) -> None:
     # Imported here: the prepare step pulls in the loaders, which generating raw data does not need.
     from orchestrator.data.prepare import prepare_kitti360
 
-    prepare_kitti360(root=raw, out=out, panorama=panorama, splits=splits, overwrite=overwrite)
+    prepare_kitti360(root=raw, out=out, panorama=panorama, splits=splits, overwrite=overwrite, workers=workers)

@@ -205,3 +205,45 @@ def test_prepare_cli_bad_input_exits_2(kitti360_sample: Path, tmp_path: Path, mo
                    "--split", "0000=everything") == 2
     assert "expected SEQUENCE=train|val|test" in capsys.readouterr().err
     assert not (tmp_path / "p").exists() and not (tmp_path / "q").exists() and not (tmp_path / "r").exists()
+
+
+# --------------------------------------------------------------------------- sequences in worker processes
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def synthetic_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from orchestrator.data import synth
+
+    # Three short sequences (train, val, test): enough for two workers to each take one.
+    return synth.synthesize(out=tmp_path_factory.mktemp("synthroot") / "d", preset="tiny", sequences=3, seed=2,
+                            frames=8, prepare=False, workers=1).raw
+
+
+@pytest.mark.slow
+def test_parallel_prepare_writes_the_same_bytes_as_one_process(synthetic_root: Path, tmp_path: Path) -> None:
+    inline = prepare_kitti360(root=synthetic_root, out=tmp_path / "inline", panorama="rendered", workers=0)
+    pooled = prepare_kitti360(root=synthetic_root, out=tmp_path / "pooled", panorama="rendered", workers=2)
+    a, b = _tree(tmp_path / "inline"), _tree(tmp_path / "pooled")
+    assert len(inline.sequences) == 3 and sum(s["frames"] for s in inline.sequences.values()) > 0
+    assert sum(k.endswith(".bin") for k in a) == sum(s["frames"] for s in inline.sequences.values())
+    assert a.keys() == b.keys()
+    assert [k for k in a if a[k] != b[k]] == []
+    assert pooled.sequences == inline.sequences and pooled.skipped == inline.skipped
+
+
+def test_an_error_in_a_worker_is_the_same_one_line_error_and_leaves_nothing(synthetic_root: Path,
+                                                                            tmp_path: Path) -> None:
+    root = tmp_path / "root"
+    shutil.copytree(synthetic_root, root)
+    names = k.Kitti360Layout(root=root).sequences()
+    bad = sorted(k.Kitti360Layout(root=root).velodyne_dir(names[1]).glob("*.bin"))[-1]
+    bad.write_bytes(b"\x00" * 100)
+    out = tmp_path / "out"
+    with pytest.raises(DataError, match=rf"^{bad}: size 100 bytes is not a multiple of 16"):
+        prepare_kitti360(root=root, out=out, panorama="rendered", workers=2)
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["root"]  # no staging folder left behind
