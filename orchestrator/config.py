@@ -90,8 +90,10 @@ _RUN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "eval": {"batch_size": 32},
     },
     "tiny": {
-        "data": {"num_points": 2048, "workers": 0},
-        "train": {"epochs": 8, "batch_size": 16, "grad_accum": 1, "optimizer": "adamw", "lr_image": 1e-3,
+        # Yaw augmentation and 10 epochs: what the learning check (benchmarks/bench_learning.py)
+        # needed on the default synthetic world; without it the tiny model overfits its 1,194 pairs.
+        "data": {"num_points": 2048, "workers": 0, "augment_yaw": True},
+        "train": {"epochs": 10, "batch_size": 16, "grad_accum": 1, "optimizer": "adamw", "lr_image": 1e-3,
                   "lr_point": 1e-3, "lr_aggregator": 2e-3, "weight_decay": 0.01, "weight_decay_aggregator": 0.01,
                   "warmup_epochs": 1, "warmup_start_lr": 1e-4, "min_lr": 1e-5, "log_every": 5},
         "eval": {"batch_size": 64},

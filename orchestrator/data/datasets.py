@@ -537,7 +537,7 @@ def build_datasets(*, data: DataConfig, model: ModelConfig, seed: int) -> Datase
     if data.augment_yaw and w != 2 * h:
         raise ConfigError(
             f"data.augment_yaw=true needs equirectangular panoramas (W = 2H); {dataset.root / 'dataset.yaml'} "
-            f"has image_size {h}x{w}"
+            f"has image_size {h}x{w}; pass --set data.augment_yaw=false for perspective images"
         )
     images = _Images(root=dataset.root, stored_size=dataset.image_size, size=tuple(model.image_size))
     cache = GroupCache(directory=dataset.root / ".cache" / "groups") if data.cache else None

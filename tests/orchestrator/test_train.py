@@ -41,9 +41,10 @@ def _cfg(data: Path, **over):
 
 def test_loss_falls_val_recall_rises_and_everything_is_tracked(memo_world: Path, tmp_path: Path):
     # A 5 m radius makes the untrained recall low (a handful of positives out of ~26); batches of 4
-    # without warm-up and colour jitter give enough optimiser steps to memorise in 4 short epochs.
+    # without warm-up, colour jitter and yaw augmentation give enough optimiser steps to memorise in 4 short epochs.
     cfg = _cfg(memo_world, **{"train.epochs": 4, "eval.positive_radius": 5.0, "train.batch_size": 4,
-                              "train.warmup_epochs": 0, "data.color_jitter": 0.0})
+                              "train.warmup_epochs": 0, "data.color_jitter": 0.0,
+                              "data.augment_yaw": False})
     seen: list[tuple[int, float]] = []
     out = execute_run(cfg, run_dir=tmp_path / "run", experiment="test-train", run_name="learn",
                       epoch_callback=lambda e, m: seen.append((e, m["val/recall@1"])))
