@@ -312,6 +312,35 @@ def build_report(study: Study, *, metrics: Sequence[str] = DEFAULT_METRICS, n_bo
                           n_boot=n_boot)
 
 
+def study_plot_inputs(
+    report: Report, *, results: Sequence[RunResult], max_n: int = 25
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """(values, low, high) of shape (rows, metrics) and {row: (ns, mean recall@N over seeds)}.
+
+    The inputs of `diagnostics.write_study_plots`; NaN where a row has no value.
+    """
+    from orchestrator import evaluate
+
+    shape = (len(report.rows), len(report.metrics))
+    values, low, high = (np.full(shape, np.nan) for _ in range(3))
+    for i, row in enumerate(report.rows):
+        for j, metric in enumerate(report.metrics):
+            cell = row.cells.get(metric)
+            if cell is not None and cell.n:
+                values[i, j], (low[i, j], high[i, j]) = cell.mean, cell.ci
+    ns = np.arange(1, max_n + 1)
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for row in report.rows:
+        per_seed = [
+            [evaluate.recall_at(first_positive_rank=r.queries.rank, ns=ns, no_positive=r.no_positive)[int(n)]
+             for n in ns]
+            for r in results if r.row == row.name and r.queries is not None
+        ]
+        if per_seed:
+            curves[row.name] = (ns, np.nanmean(np.asarray(per_seed, dtype=float), axis=0))
+    return values, low, high, curves
+
+
 # --------------------------------------------------------------------------- rendering
 def _scale(metric: str) -> tuple[float, int]:
     """Display factor and decimals: recall in percent (as papers print it), F1 / AP as fractions."""

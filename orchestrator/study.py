@@ -791,8 +791,24 @@ def _log_report(study: Study, parent: Any) -> None:
     try:
         from orchestrator import report, tracking
 
-        table = report.build_report(study)
+        results = report.load_results(study)
+        table = report.compute_report(study, results=results, params=report.row_parameters(study))
         parent.log_text(report.render(table, fmt="md"), artifact_file="report.md")
         tracking.log_file_text(parent, text=report.render(table, fmt="csv"), name="report.csv")
     except Exception:
         logging.getLogger(__name__).exception("could not build the report for the parent run")
+        return
+    try:  # the per-study plots: metrics per row with intervals, Recall@N of every row
+        import tempfile
+
+        from orchestrator import diagnostics
+
+        values, low, high, curves = report.study_plot_inputs(table, results=results)
+        with tempfile.TemporaryDirectory() as tmp:
+            written = diagnostics.write_study_plots(
+                out_dir=Path(tmp), rows=[r.name for r in table.rows], metrics=list(table.metrics),
+                values=values, low=low, high=high, curves=curves, baseline=table.baseline, study=study.name)
+            for path in written.values():
+                parent.log_artifact(path, artifact_path="plots")
+    except Exception:
+        logging.getLogger(__name__).exception("could not draw the study plots for the parent run")

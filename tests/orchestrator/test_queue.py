@@ -283,6 +283,7 @@ def test_real_tiny_runs_through_two_workers_and_report(ws: Path) -> None:
     assert _row_params(table) and table.rows[0].p_value is None and table.rows[1].test == "mcnemar"
     parent = next(r for r in tracking.find_runs(experiment="real") if r.tags.get("i2ploc.kind") == "study-launch")
     assert {"report.md", "report.csv", "real.yaml"} <= set(tracking.list_artifacts(parent.run_id))
+    assert {"plots/study_metrics.png", "plots/study_recall.png"} <= set(tracking.list_artifacts(parent.run_id, "plots"))
 
 
 def _row_params(table) -> bool:
