@@ -419,18 +419,25 @@ class TrainPairs(Dataset):
         }
 
 
-class QueryImages(Dataset):
-    """Evaluation queries: images, no augmentation."""
+class _EvalItems(Dataset):
+    """What both evaluation sides share: their frames, positions (n, 2) and sequence names."""
 
-    def __init__(self, *, records: Sequence[FrameRecord], offsets: Sequence[float], images: _Images) -> None:
+    def __init__(self, *, records: Sequence[FrameRecord], offsets: Sequence[float]) -> None:
         self.records = tuple(records)
         self.offsets = tuple(offsets)
-        self.images = images
         self.positions = _positions(self.records, self.offsets)
         self.sequences = tuple(r.sequence for r in self.records)
 
     def __len__(self) -> int:
         return len(self.records)
+
+
+class QueryImages(_EvalItems):
+    """Evaluation queries: images, no augmentation."""
+
+    def __init__(self, *, records: Sequence[FrameRecord], offsets: Sequence[float], images: _Images) -> None:
+        super().__init__(records=records, offsets=offsets)
+        self.images = images
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
         rec = self.records[index]
@@ -442,21 +449,15 @@ class QueryImages(Dataset):
         }
 
 
-class DatabaseSubmaps(Dataset):
+class DatabaseSubmaps(_EvalItems):
     """Evaluation database: grouped submaps from one fixed subsample per item."""
 
     def __init__(
         self, *, records: Sequence[FrameRecord], offsets: Sequence[float], submaps: _Submaps, seed: int
     ) -> None:
-        self.records = tuple(records)
-        self.offsets = tuple(offsets)
+        super().__init__(records=records, offsets=offsets)
         self.submaps = submaps
         self.seed = seed
-        self.positions = _positions(self.records, self.offsets)
-        self.sequences = tuple(r.sequence for r in self.records)
-
-    def __len__(self) -> int:
-        return len(self.records)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
         rec = self.records[index]

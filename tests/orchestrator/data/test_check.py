@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from cli_helpers import run_cli
 
 from orchestrator.data.check import check_dataset
 
@@ -92,16 +93,6 @@ def test_broken_metadata(tmp_path: Path) -> None:
     assert problems[0] == "dataset.yaml: format must be 'i2ploc-prepared/1', got 'other'"
 
 
-def run_cli(monkeypatch: pytest.MonkeyPatch, *args: str) -> int:
-    """The real entry point (its UserError -> exit 2 handling included), in-process."""
-    from orchestrator.cli.main import main
-
-    monkeypatch.setattr("sys.argv", ["i2ploc", *args])
-    try:
-        main()
-    except SystemExit as stop:
-        return int(stop.code or 0)
-    return 0
 
 
 def test_check_cli_lists_problems_and_exits_2(clean: Path, monkeypatch: pytest.MonkeyPatch,

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from cli_helpers import run_cli
 
 from orchestrator.data import kitti360 as k
 from orchestrator.data.datasets import open_dataset
@@ -109,16 +110,6 @@ def test_wrong_image_size_and_existing_output(kitti360_sample: Path, tmp_path: P
         prepare_kitti360(root=root, out=tmp_path / "o2", panorama="perspective", splits={"0042": "train"})
 
 
-def run_cli(monkeypatch: pytest.MonkeyPatch, *args: str) -> int:
-    """The real entry point (its UserError -> exit 2 handling included), in-process."""
-    from orchestrator.cli.main import main
-
-    monkeypatch.setattr("sys.argv", ["i2ploc", *args])
-    try:
-        main()
-    except SystemExit as stop:
-        return int(stop.code or 0)
-    return 0
 
 
 # --------------------------------------------------------------------------- KITTI odometry
