@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import yaml
 
-from orchestrator.data.datasets import FORMAT, INDEX_COLUMNS, ROLES, SOURCES, SPLITS
+from orchestrator.data.format import FORMAT, INDEX_COLUMNS, ROLES, SOURCES, SPLITS
 
 
 @dataclass(frozen=True)

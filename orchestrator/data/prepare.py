@@ -32,6 +32,7 @@ import numpy as np
 import yaml
 
 from orchestrator.data import kitti, kitti360
+from orchestrator.data.format import FORMAT, SPLITS
 from orchestrator.data.splits import assign_roles
 from orchestrator.data.stitch import FISHEYE_NAMES, rig_stitch_maps, stitch
 from orchestrator.data.submaps import SubmapParams, build_submaps
@@ -94,8 +95,6 @@ def _kitti360_split(name: str, *, splits: Mapping[str, str] | None, all_names: l
 
 
 def _check_splits(splits: Mapping[str, str] | None, *, names: list[str], root: Path) -> None:
-    from orchestrator.data.datasets import SPLITS  # not at the top: see _finish
-
     known = set(names) | {_sequence_number(n) for n in names}
     for name, split in (splits or {}).items():
         if split not in SPLITS:
@@ -220,10 +219,6 @@ def _finish(
     *, staging: _AtomicDir, source: str, image_size: tuple[int, int], sequences: list[_Sequence],
     skipped: list[dict[str, Any]],
 ) -> PrepareReport:
-    # Imported here, not at the top: datasets pulls in torch, which the spawned sequence workers
-    # (importing this module) do not need and would each spend seconds loading.
-    from orchestrator.data.datasets import FORMAT
-
     kept = [s for s in sequences if s.rows]
     if not kept:
         reasons = "; ".join(sorted({str(s.get("reason")) for s in skipped})[:3]) or "no sequences"

@@ -18,7 +18,7 @@ matplotlib.use("Agg")  # files only, no display; set before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from orchestrator.data.datasets import open_dataset, read_submap  # noqa: E402
+from orchestrator.data.format import open_dataset, read_submap  # noqa: E402
 from orchestrator.data.kitti360 import read_image  # noqa: E402
 from orchestrator.errors import DataError  # noqa: E402
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -22,11 +24,11 @@ from orchestrator.data.datasets import (
     TRAIN_SUBSAMPLE_POOL,
     build_datasets,
     derive_seed,
-    open_dataset,
     rotate_about_z,
     subsample_indices,
     yaw_for_roll,
 )
+from orchestrator.data.format import open_dataset
 from orchestrator.errors import ConfigError, DataError
 
 STORED = (24, 48)  # stored panorama size (H, W), 2:1 like an equirectangular image
@@ -444,3 +446,10 @@ def test_datasets_over_a_synthesized_dataset(tmp_path: Path) -> None:
         rec = split.database.records[0]
         np.testing.assert_array_equal(first["position"].numpy(), [rec.east, rec.north])
     assert list((out / ".cache" / "groups").rglob("*.npy"))
+
+
+def test_the_format_module_does_not_import_torch() -> None:
+    # prepare.py's spawned sequence workers import the format at the top; torch would cost each seconds.
+    code = "import sys, orchestrator.data.format, orchestrator.data.prepare; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

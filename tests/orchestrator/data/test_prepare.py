@@ -12,7 +12,7 @@ import yaml
 from cli_helpers import run_cli
 
 from orchestrator.data import kitti360 as k
-from orchestrator.data.datasets import open_dataset
+from orchestrator.data.format import open_dataset
 from orchestrator.data.prepare import prepare_kitti, prepare_kitti360
 from orchestrator.errors import DataError
 
