@@ -21,6 +21,7 @@ from optuna.storages import RDBStorage, fail_stale_trials
 from optuna.storages.journal import JournalFileBackend, JournalStorage
 
 from orchestrator.errors import UserError
+from orchestrator.uri import is_sqlite
 
 # A worker records a heartbeat every HEARTBEAT_S; a trial silent for GRACE_S is stale. The grace
 # is generous because a false "stale" would let a second worker start the same run.
@@ -71,7 +72,7 @@ def open_storage(
         if not path.name:
             raise StorageError(f"--storage {url!r}: no journal file name")
         return _journal(path, grace_s=grace_s)
-    if scheme.startswith("sqlite"):
+    if is_sqlite(url):
         if parallel:
             raise StorageError(
                 f"--storage {url!r}: SQLite cannot be shared by parallel workers (\"database is locked\"); "

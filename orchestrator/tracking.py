@@ -12,7 +12,6 @@ Step metrics are buffered and written with one `MlflowClient.log_batch` call per
 from __future__ import annotations
 
 import logging
-import os
 import platform
 import subprocess
 import tempfile
@@ -27,12 +26,14 @@ from mlflow import MlflowClient
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 
+from orchestrator import tags as T
+from orchestrator.uri import artifact_root, tracking_uri
+
 log = logging.getLogger(__name__)
 
-DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
-PARENT_TAG = "mlflow.parentRunId"
-ERROR_TAG = "i2ploc.error"
-STOP_REASON_TAG = "i2ploc.stop_reason"
+PARENT_TAG = T.PARENT
+ERROR_TAG = T.ERROR
+STOP_REASON_TAG = T.STOP_REASON
 STATUSES = ("FINISHED", "FAILED", "KILLED")
 
 # MLflow's limits per log_batch request.
@@ -57,33 +58,24 @@ def metric_key(stored: str) -> str:
     return stored.replace(_AT_STORED, _AT)
 
 
-def tracking_uri() -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
-
-
 def client(uri: str | None = None) -> MlflowClient:
     """One client per store (the SQLite schema check on first use takes a second or two)."""
     uri = uri or tracking_uri()
     if uri not in _clients:
-        db = _sqlite_path(uri)
-        if db is not None:
-            db.parent.mkdir(parents=True, exist_ok=True)
+        root = artifact_root(uri)
+        if root is not None:
+            root.parent.mkdir(parents=True, exist_ok=True)
         _clients[uri] = MlflowClient(tracking_uri=uri)
     return _clients[uri]
 
 
-def _sqlite_path(uri: str) -> Path | None:
-    prefix = "sqlite:///"
-    return Path(uri[len(prefix):]) if uri.startswith(prefix) else None
-
-
 def _artifact_location(uri: str, experiment: str) -> str | None:
     """Artifacts beside a local SQLite store (`<db dir>/artifacts/<experiment>`); a server decides itself."""
-    db = _sqlite_path(uri)
-    if db is None:
+    root = artifact_root(uri)
+    if root is None:
         return None
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in experiment)
-    return (db.parent.resolve() / "artifacts" / safe).as_uri()
+    return (root.resolve() / safe).as_uri()
 
 
 def experiment_id(name: str, *, uri: str | None = None) -> str:
@@ -299,12 +291,12 @@ def log_provenance(
     repo = repo or Path(__file__).resolve().parents[1]
     commit, dirty, diff = git_state(repo)
     tracker.log_params(params)
-    tags: dict[str, str] = {"i2ploc.config_hash": config_hash, "i2ploc.device": device,
-                            "git.dirty": str(dirty).lower(), "i2ploc.host": platform.node()}
+    tags: dict[str, str] = {T.CONFIG_HASH: config_hash, T.DEVICE: device,
+                            T.GIT_DIRTY: str(dirty).lower(), T.HOST: platform.node()}
     if commit:
-        tags["mlflow.source.git.commit"] = commit
-        tags["git.commit"] = commit
-    tags.update({f"version.{k}": v for k, v in package_versions().items()})
+        tags[T.GIT_SOURCE_COMMIT] = commit
+        tags[T.GIT_COMMIT] = commit
+    tags.update({f"{T.VERSION_PREFIX}{k}": v for k, v in package_versions().items()})
     tracker.set_tags(tags)
     tracker.log_text(config_yaml, artifact_file="config.yaml")
     if dirty and diff:

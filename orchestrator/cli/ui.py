@@ -29,6 +29,7 @@ from orchestrator import tracking
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
 from orchestrator.storage import DEFAULT_QUEUE_DIR, default_journal_path, open_storage
+from orchestrator.uri import artifact_root, is_remote
 
 log = logging.getLogger(__name__)
 HOST = "127.0.0.1"  # never another interface: the stores hold unpublished results
@@ -65,8 +66,8 @@ def _executable(name: str) -> str:
 
 
 def _artifact_root(uri: str) -> list[str]:
-    if uri.startswith("sqlite:///"):
-        root = Path(uri[len("sqlite:///"):]).parent / "artifacts"
+    root = artifact_root(uri)
+    if root is not None:
         root.mkdir(parents=True, exist_ok=True)
         return ["--default-artifact-root", root.resolve().as_uri()]
     return []
@@ -112,9 +113,9 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
     out = (lambda name: open(log_dir / f"{name}.log", "wb")) if log_dir else (lambda name: subprocess.DEVNULL)
     try:
         mlflow_url = None
-        if not uri.startswith(("http://", "https://")):
-            if uri.startswith("sqlite:///"):
-                Path(uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+        if not is_remote(uri):
+            if (root := artifact_root(uri)) is not None:
+                root.parent.mkdir(parents=True, exist_ok=True)
             cmd = [_executable("mlflow"), "server", "--backend-store-uri", uri, *_artifact_root(uri),
                    "--host", HOST, "--port", str(port), "--workers", "1"]
             procs.append(subprocess.Popen(cmd, stdout=out("mlflow"), stderr=subprocess.STDOUT, start_new_session=True))
