@@ -12,11 +12,13 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
-class _Strict(BaseModel):
+class Strict(BaseModel):
+    """The project's one pydantic base: unknown keys are errors, configs are immutable values."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ModelConfig(_Strict):
+class ModelConfig(Strict):
     # --- image tower (ViT, timm layout) ---
     image_size: tuple[int, int] = (512, 1024)  # (H, W) of the equirectangular panorama
     image_tokenizer: Literal["patch", "spherical"] = "patch"  # "spherical" = SphereCNN hybrid stem
@@ -83,7 +85,7 @@ class ModelConfig(_Strict):
         return self
 
 
-class LossConfig(_Strict):
+class LossConfig(Strict):
     infonce: Literal["one_way", "symmetric", "joint"] = "one_way"  # [paper] one_way; [code] joint
     temperature: float = Field(0.07, gt=0)  # tau
     learnable_temperature: bool = False

@@ -7,27 +7,25 @@ studies resumable and free of duplicates.
 from __future__ import annotations
 
 import copy
-import difflib
 import hashlib
 import json
 from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from models.config import LOSS_PRESETS, MODEL_PRESETS, LossConfig, ModelConfig
 from orchestrator.errors import ConfigError
+from orchestrator.schema import Strict
+from orchestrator.schema import format_validation_error as _format
+from orchestrator.util import flatten, suggest
 
 PresetName = Literal["paper", "small", "tiny"]
 PRESETS: tuple[str, ...] = ("paper", "small", "tiny")
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class DataConfig(_Strict):
+class DataConfig(Strict):
     path: str = "data/synth"  # a prepared dataset (`i2ploc data prepare` / `i2ploc data synth`)
     num_points: int = Field(20480, ge=1)  # [code] points sampled per submap before grouping
     augment_yaw: bool = False  # same random yaw for panorama (roll) and points (rotation about z)
@@ -39,7 +37,7 @@ class DataConfig(_Strict):
     test_sequences: tuple[str, ...] | None = None
 
 
-class TrainConfig(_Strict):
+class TrainConfig(Strict):
     epochs: int = Field(100, ge=0)
     batch_size: int = Field(4, ge=2)  # InfoNCE negatives stay within one micro-batch
     grad_accum: int = Field(64, ge=1)
@@ -59,7 +57,7 @@ class TrainConfig(_Strict):
     log_every: int = Field(10, ge=1)  # optimiser steps between step-metric batches
 
 
-class EvalConfig(_Strict):
+class EvalConfig(Strict):
     positive_radius: float = Field(20.0, gt=0)  # metres, planar, inclusive
     recall_at: tuple[int, ...] = (1, 5, 10, 15, 20)
     no_positive: Literal["exclude", "fail"] = "exclude"  # queries without positive: excluded / failures
@@ -70,7 +68,7 @@ class EvalConfig(_Strict):
     diagnostics: bool = True
 
 
-class RunConfig(_Strict):
+class RunConfig(Strict):
     preset: PresetName = "tiny"
     data: DataConfig = DataConfig()
     model: ModelConfig = ModelConfig()
@@ -104,7 +102,7 @@ _RUN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 def preset_dict(preset: str) -> dict[str, Any]:
     """The nested dict of a preset's values (only what differs from the field defaults)."""
     if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}{_suggest(preset, PRESETS)}; choose one of {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown preset {preset!r}{suggest(preset, PRESETS)}; choose one of {', '.join(PRESETS)}")
     out = copy.deepcopy(_RUN_PRESETS[preset])
     out["preset"] = preset
     out["model"] = {**copy.deepcopy(MODEL_PRESETS[preset]), **out.get("model", {})}
@@ -143,7 +141,7 @@ def set_dotted(tree: dict[str, Any], dotted: str, value: Any, *, source: str) ->
             where = ".".join(parts[:depth]) or "the config"
             raise ConfigError(
                 f"{source}: unknown key {dotted!r} ({key!r} is not a field of {where}"
-                f"{_suggest(key, fields)})"
+                f"{suggest(key, fields)})"
             )
         if depth == len(parts) - 1:
             node[key] = value
@@ -178,17 +176,8 @@ def config_hash(cfg: RunConfig) -> str:
 
 def flatten_config(cfg: RunConfig) -> dict[str, str]:
     """{"model.saliency": "True", ...}: the form MLflow params and report columns use."""
-    out: dict[str, str] = {}
-
-    def walk(prefix: str, value: Any) -> None:
-        if isinstance(value, dict):
-            for k, v in value.items():
-                walk(f"{prefix}.{k}" if prefix else k, v)
-        else:
-            out[prefix] = json.dumps(value) if isinstance(value, list | tuple) else str(value)
-
-    walk("", cfg.model_dump(mode="json"))
-    return out
+    return {k: json.dumps(v) if isinstance(v, list | tuple) else str(v)
+            for k, v in flatten(cfg.model_dump(mode="json")).items()}
 
 
 def config_to_yaml(cfg: RunConfig) -> str:
@@ -196,33 +185,5 @@ def config_to_yaml(cfg: RunConfig) -> str:
 
 
 def format_validation_error(err: ValidationError, *, source: str) -> str:
-    """One line per problem: `source: key.path: what was expected, got what`."""
-    lines = []
-    for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"] if not isinstance(p, int)) or "config"
-        if e["type"] == "extra_forbidden":
-            key = str(e["loc"][-1])
-            parent = _model_at(e["loc"][:-1])
-            hint = _suggest(key, parent.model_fields) if parent else ""
-            lines.append(f"{source}: unknown key {path!r}{hint}")
-            continue
-        msg = e["msg"]
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
-        lines.append(f"{source}: {path}: {msg}, got {e.get('input')!r}")
-    return "; ".join(lines)
-
-
-def _model_at(loc: tuple) -> type[BaseModel] | None:
-    model: type[BaseModel] = RunConfig
-    for key in loc:
-        field = model.model_fields.get(str(key))
-        if field is None or not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
-            return None
-        model = field.annotation
-    return model
-
-
-def _suggest(word: str, choices: Iterable[str]) -> str:
-    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
-    return f"; did you mean {close[0]!r}?" if close else ""
+    """One clause per problem: `source: key.path: what was expected, got what` (see orchestrator.schema)."""
+    return _format(err, source=source, root=RunConfig)
