@@ -21,6 +21,7 @@ from pathlib import Path
 from orchestrator import tracking
 from orchestrator.config import RunConfig, config_hash, config_to_yaml, flatten_config
 from orchestrator.data.datasets import build_datasets
+from orchestrator.data.lineage import describe as describe_dataset
 from orchestrator.errors import StopRun, UserError
 from orchestrator.evaluate import EvalResult
 from orchestrator.train import (
@@ -79,8 +80,11 @@ def execute_run(
     try:
         result = train(cfg, datasets=datasets, run_dir=run_dir, tracker=tracker, epoch_callback=epoch_callback,
                        quiet=quiet, device=device)
-        # Per-epoch "val/..." stays the history; the selected checkpoint's values go under "best/".
-        tracker.log_metrics({(f"best/{k}" if k.startswith("val/") else k): v for k, v in result.metrics.items()},
+        # Per-epoch "val/..." stays the history; the selected checkpoint's values go under "best/", at the
+        # step of the epoch they were measured in (so a chart puts them on the curve); the rest at the end.
+        tracker.log_metrics({f"best/{k}": v for k, v in result.metrics.items() if k.startswith("val/")},
+                            step=result.best_epoch)
+        tracker.log_metrics({k: v for k, v in result.metrics.items() if not k.startswith("val/")},
                             step=result.epochs_done)
         if result.stop_reason:
             tracker.set_tags({tracking.STOP_REASON_TAG: result.stop_reason})
@@ -129,10 +133,18 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
     all_tags = {"i2ploc.config_hash": config_hash(cfg), "i2ploc.preset": cfg.preset, RUN_DIR_TAG: str(run_dir.resolve()),
                 "i2ploc.kind": "train", **(tags or {})}
     tracker = tracking.start_run(experiment=experiment, run_name=run_name, tags=all_tags, parent_run_id=parent_run_id)
+    log_dataset(tracker, cfg, context="train")
     name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
     tracking.log_provenance(tracker, params=flatten_config(cfg), config_yaml=config_to_yaml(cfg),
                             config_hash=config_hash(cfg), device=f"{dev} ({name}, {precision})")
     return tracker
+
+
+def log_dataset(tracker: tracking.RunTracker, cfg: RunConfig, *, context: str) -> None:
+    """The prepared dataset (name, folder, content digest) as the run's MLflow dataset input."""
+    lin = describe_dataset(cfg.data)
+    tracking.log_dataset(tracker, name=lin.name, path=lin.path, digest=lin.digest, context=context,
+                         profile=lin.profile)
 
 
 def log_eval_artifacts(tracker: tracking.RunTracker, result: EvalResult, *, split: str) -> None:
@@ -238,6 +250,7 @@ def evaluate_checkpoint(
     if train_run_id:
         tags[EVALUATED_RUN_TAG] = train_run_id
     tracker = tracking.start_run(experiment=experiment, run_name=f"eval-{split}-{Path(checkpoint).stem}", tags=tags)
+    log_dataset(tracker, cfg, context=split)
     try:
         tracker.log_params({"checkpoint_epoch": ckpt.get("epoch"), "data.path": cfg.data.path, "split": split})
         tracker.log_metrics(metrics, step=int(ckpt.get("epoch", 0)))

@@ -676,7 +676,8 @@ def run_study(
     parent = tracking.start_run(experiment=study.name, run_name=f"{launch} {time.strftime('%Y-%m-%d %H:%M:%S')}",
                                 tags={TAG_KIND: LAUNCH_KIND, "i2ploc.study": study.name,
                                       "i2ploc.host": platform.node(), "i2ploc.storage": qs.kind,
-                                      "i2ploc.workers": str(len(slots))})
+                                      "i2ploc.workers": str(len(slots))},
+                                description=tracking.study_description(study.spec.description, path=study.path))
     parent.log_artifact(study.path)
     parent.log_params({"study.runs": len(runs), "study.todo": len(todo), "study.workers": len(slots),
                        "study.devices": ",".join(slots)})

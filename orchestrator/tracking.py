@@ -11,11 +11,16 @@ Step metrics are buffered and written with one `MlflowClient.log_batch` call per
 
 from __future__ import annotations
 
+import functools
 import logging
 import platform
+import re
 import subprocess
+import sys
 import tempfile
 import time
+import urllib.parse
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import metadata
@@ -27,6 +32,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 
 from orchestrator import tags as T
+from orchestrator.errors import UserError
 from orchestrator.uri import artifact_root, tracking_uri
 
 log = logging.getLogger(__name__)
@@ -78,15 +84,24 @@ def _artifact_location(uri: str, experiment: str) -> str | None:
     return (root.resolve() / safe).as_uri()
 
 
-def experiment_id(name: str, *, uri: str | None = None) -> str:
-    """The experiment's id, created on first use (safe when two workers race to create it)."""
+def experiment_id(name: str, *, uri: str | None = None, description: str | None = None) -> str:
+    """The experiment's id, created on first use (safe when two workers race to create it).
+
+    Created as a model-training experiment with `description` as its note (see experiment_tags);
+    an existing one gets the kind tag when it lacks it and the note when `description` is given.
+    Refuses (UserError) to write into an experiment whose artifacts live outside a local store's
+    folder: see check_artifact_home.
+    """
     uri = uri or tracking_uri()
     c = client(uri)
     exp = c.get_experiment_by_name(name)
     if exp is not None:
+        check_artifact_home(uri, what=f"experiment {name!r}", location=exp.artifact_location)
+        _update_experiment_tags(c, exp, description)
         return exp.experiment_id
     try:
-        return c.create_experiment(name, artifact_location=_artifact_location(uri, name))
+        return c.create_experiment(name, artifact_location=_artifact_location(uri, name),
+                                   tags=experiment_tags(description))
     except MlflowException:
         exp = c.get_experiment_by_name(name)
         if exp is None:
@@ -114,7 +129,8 @@ class RunTracker(Protocol):
 class Tracker:
     """One MLflow run. Metrics are buffered until `flush` (or until the buffer is full)."""
 
-    def __init__(self, *, run_id: str, uri: str | None = None, flush_seconds: float = 30.0) -> None:
+    def __init__(self, *, run_id: str, uri: str | None = None, flush_seconds: float = 30.0,
+                 system_metrics: bool = False, resumed: bool = False) -> None:
         self.run_id = run_id
         self.uri = uri or tracking_uri()
         self._client = client(self.uri)
@@ -122,6 +138,7 @@ class Tracker:
         self._flush_seconds = flush_seconds
         self._last_flush = time.monotonic()
         self.batches_written = 0  # observable by tests and the overhead benchmark
+        self._monitor = _start_system_metrics(run_id, uri=self.uri, resumed=resumed) if system_metrics else None
 
     def log_params(self, params: Mapping[str, Any]) -> None:
         items = [Param(str(k), _clip(str(v), 6000)) for k, v in params.items()]
@@ -158,6 +175,9 @@ class Tracker:
     def terminate(self, *, status: str, error: str | None = None) -> None:
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, got {status=}")
+        if self._monitor is not None:  # its last samples belong to the run: stop it before the status changes
+            self._monitor.finish()
+            self._monitor = None
         try:
             self.flush()
         finally:
@@ -190,25 +210,35 @@ def start_run(
     tags: Mapping[str, str] | None = None,
     parent_run_id: str | None = None,
     uri: str | None = None,
+    description: str | None = None,
+    system_metrics: bool | None = None,
 ) -> Tracker:
-    """Create a run (a child of `parent_run_id` when given) and return its tracker."""
+    """Create a run (a child of `parent_run_id` when given) and return its tracker.
+
+    The run carries what MLflow's fluent `start_run` would set (user, source, git commit: see
+    run_context_tags) under `tags`. `description` goes to the experiment (experiment_id).
+    `system_metrics`: MLflow's CPU / RAM / disk / GPU monitor logs `system/*` while the run is
+    open; None follows MLflow's own switch MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING.
+    """
     uri = uri or tracking_uri()
-    all_tags = {k: str(v) for k, v in (tags or {}).items()}
+    exp_id = experiment_id(experiment, uri=uri, description=description)
+    all_tags = {**run_context_tags(), **{k: str(v) for k, v in (tags or {}).items()}}
     if parent_run_id:
         all_tags[PARENT_TAG] = parent_run_id
-    run = client(uri).create_run(experiment_id(experiment, uri=uri), tags=all_tags, run_name=run_name)
-    return Tracker(run_id=run.info.run_id, uri=uri)
+    run = client(uri).create_run(exp_id, tags=all_tags, run_name=run_name)
+    return Tracker(run_id=run.info.run_id, uri=uri, system_metrics=system_metrics_enabled(system_metrics))
 
 
-def reopen_run(*, run_id: str, uri: str | None = None) -> Tracker:
+def reopen_run(*, run_id: str, uri: str | None = None, system_metrics: bool | None = None) -> Tracker:
     """Continue an existing run (resume after a crash or Ctrl-C): status back to RUNNING."""
     uri = uri or tracking_uri()
     c = client(uri)
     run = c.get_run(run_id)  # raises when the run does not exist
+    check_artifact_home(uri, what=f"run {run_id}", location=run.info.artifact_uri)
     c.update_run(run_id, status="RUNNING")
     if ERROR_TAG in run.data.tags:  # the error of the interrupted attempt no longer describes the run
         c.delete_tag(run_id, ERROR_TAG)
-    return Tracker(run_id=run_id, uri=uri)
+    return Tracker(run_id=run_id, uri=uri, system_metrics=system_metrics_enabled(system_metrics), resumed=True)
 
 
 @dataclass(frozen=True)
@@ -365,3 +395,147 @@ def find_runs(
 
 def _quote(value: str) -> str:
     return value.replace("\\", "\\\\").replace("'", "\\'")
+
+
+# ---------------------------------------------------------------- experiments and run context
+# What the MLflow 3 UI reads to present an experiment and its runs: without the kind tag it opens
+# an experiment in its GenAI mode; runs made with MlflowClient.create_run lack the user / source /
+# commit tags that the fluent API adds, which leaves "Created by" and "Source" empty.
+
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+TRAINING_EXPERIMENT = "custom_model_development"  # the UI's "model training" experiment kind
+NOTE_TAG = "mlflow.note.content"  # the experiment's (or run's) description in the UI
+DEFAULT_DESCRIPTION = "Training runs of i2ploc (image -> LiDAR point-cloud localization)."
+
+
+def experiment_tags(description: str | None) -> dict[str, str]:
+    return {EXPERIMENT_KIND_TAG: TRAINING_EXPERIMENT, NOTE_TAG: description or DEFAULT_DESCRIPTION}
+
+
+def study_description(text: str, *, path: Path) -> str:
+    """An experiment's note for a study: its own description, then the file it came from."""
+    return f"{text.strip() or 'i2ploc study'}\n\nStudy file: {Path(path).resolve()}"
+
+
+def _update_experiment_tags(c: MlflowClient, exp: Any, description: str | None) -> None:
+    """An experiment made before these tags existed (or by someone else) gets the kind; a study its note."""
+    if EXPERIMENT_KIND_TAG not in exp.tags:
+        c.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, TRAINING_EXPERIMENT)
+    if description and exp.tags.get(NOTE_TAG) != description:
+        c.set_experiment_tag(exp.experiment_id, NOTE_TAG, description)
+
+
+def entry_point(argv: list[str] | None = None) -> str:
+    """The command that made the run, e.g. `i2ploc study run` (program name + up to two sub-command words)."""
+    argv = sys.argv if argv is None else argv
+    if not argv or not argv[0]:
+        return "<console>"
+    program = Path(argv[0]).name
+    if program in ("main.py", "__main__.py"):  # `python -m orchestrator.cli.main`
+        program = "i2ploc"
+    words = []
+    for arg in argv[1:3]:
+        if not re.fullmatch(r"[a-z][a-z0-9-]*", arg):  # an option, a path or a value ends the command
+            break
+        words.append(arg)
+    return " ".join([program, *words])
+
+
+@functools.cache
+def _source_commit() -> str | None:
+    """The commit of this checkout of the code (not of the working directory, which may be anything)."""
+    commit, _, _ = git_state(Path(__file__).resolve().parents[1])
+    return commit
+
+
+def run_context_tags() -> dict[str, str]:
+    """The tags MLflow's fluent `start_run` would set: user, source name / type, git commit.
+
+    MLflow's own context providers (`resolve_tags`, plugins included) give user and source type;
+    the source name is the i2ploc command rather than the script path, and the commit is the
+    code's, found with git itself (MLflow's lookup needs GitPython and misses a venv entry point).
+    """
+    from mlflow.tracking.context.registry import resolve_tags
+    from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT, MLFLOW_SOURCE_NAME
+
+    tags = {k: str(v) for k, v in resolve_tags().items()}
+    tags[MLFLOW_SOURCE_NAME] = entry_point()
+    commit = _source_commit()
+    if commit:
+        tags[MLFLOW_GIT_COMMIT] = commit
+    return tags
+
+
+def system_metrics_enabled(requested: bool | None) -> bool:
+    """An explicit request wins; else MLflow's own switch (MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING)."""
+    if requested is not None:
+        return requested
+    from mlflow.environment_variables import MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING
+
+    return bool(MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING.get())
+
+
+def _start_system_metrics(run_id: str, *, uri: str, resumed: bool) -> Any:
+    """MLflow's monitor thread (system/cpu_utilization_percentage, system/system_memory_usage_megabytes,
+    system/gpu_* when NVML finds a GPU, ...) every MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL s (10 s)."""
+    from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+    monitor = SystemMetricsMonitor(run_id, tracking_uri=uri, resume_logging=resumed)
+    monitor.start()
+    return monitor
+
+
+# ---------------------------------------------------------------- artifact home
+# MLflow records absolute artifact locations per experiment and run. When the project folder is
+# copied or moved, those still name the old folder, and a write through them would land there.
+# Writes are refused instead, with the line saying what happened.
+
+
+def check_artifact_home(uri: str, *, what: str, location: str | None) -> None:
+    """UserError when a local SQLite store's experiment / run keeps its artifacts outside the store's folder."""
+    root = artifact_root(uri)
+    if root is None or not location or not location.startswith("file:"):
+        return  # a server or a remote artifact store decides where artifacts go
+    home = root.parent.resolve()
+    recorded = Path(urllib.parse.unquote(urllib.parse.urlparse(location).path))
+    if not recorded.is_relative_to(home):
+        raise UserError(
+            f"tracking store {home / Path(urllib.parse.urlparse(uri).path).name}: {what} keeps its artifacts in "
+            f"{recorded}, outside this store's folder {home} (the folder was copied or moved; MLflow records "
+            f"absolute paths): refusing to write into the other folder. Work in the original folder, or start "
+            f"a fresh store here (move {home} aside)")
+
+
+# ---------------------------------------------------------------- dataset lineage
+
+
+def log_dataset(tracker: RunTracker, *, name: str, path: Path, digest: str, context: str,
+                profile: Mapping[str, Any] | None = None) -> None:
+    """Record the dataset a run read as an MLflow dataset input (the UI's Dataset column / run page)."""
+    if not isinstance(tracker, Tracker):
+        return  # tracking off
+    import json
+
+    from mlflow.data.dataset_source_registry import resolve_dataset_source
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+
+    with warnings.catch_warnings():  # a file: URI matches MLflow's local source twice; it says so
+        warnings.simplefilter("ignore", UserWarning)
+        source = resolve_dataset_source(Path(path).resolve().as_uri())  # the "local" source: {"uri": ...}
+    entity = Dataset(name=name, digest=digest, source_type=source._get_source_type(), source=source.to_json(),
+                     profile=json.dumps(dict(profile), sort_keys=True) if profile is not None else None)
+    tracker._client.log_inputs(tracker.run_id, datasets=[
+        DatasetInput(dataset=entity, tags=[InputTag(key=MLFLOW_DATASET_CONTEXT, value=context)])])
+
+
+def run_datasets(run_id: str, *, uri: str | None = None) -> list[dict[str, str]]:
+    """[{name, digest, source, context}, ...] of a run's dataset inputs (for tests and reports)."""
+    run = client(uri).get_run(run_id)
+    out = []
+    for item in run.inputs.dataset_inputs if run.inputs else []:
+        tags = {t.key: t.value for t in item.tags}
+        out.append({"name": item.dataset.name, "digest": item.dataset.digest, "source": item.dataset.source,
+                    "context": tags.get("mlflow.data.context", ""), "profile": item.dataset.profile or ""})
+    return out
+
