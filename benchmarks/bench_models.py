@@ -26,12 +26,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from models.config import MODEL_PRESETS, ModelConfig  # noqa: E402
 from models.i2ploc import build_model  # noqa: E402
+from orchestrator.data.grouping import group_batch  # noqa: E402
 
 log = logging.getLogger("bench_models")
 
 
 def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def _group(points: torch.Tensor, cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The data path's grouping (open3d FPS + KD-tree kNN), as the loader workers run it."""
+    neigh, centers = group_batch(points.numpy(), num_groups=cfg.point_tokens, group_size=cfg.group_size)
+    return torch.from_numpy(neigh), torch.from_numpy(centers)
 
 
 def bench_tiny(*, repeats: int, batch: int = 8) -> dict[str, float]:
@@ -41,7 +48,7 @@ def bench_tiny(*, repeats: int, batch: int = 8) -> dict[str, float]:
     model = build_model(cfg).train()
     g = torch.Generator().manual_seed(0)
     image = torch.randn(batch, 3, *cfg.image_size, generator=g)
-    neigh, centers = model.group(torch.randn(batch, 2048, 3, generator=g) * 20)
+    neigh, centers = _group(torch.randn(batch, 2048, 3, generator=g) * 20, cfg)
     times = []
     for i in range(repeats + 2):  # two warm-up steps
         model.zero_grad(set_to_none=True)
@@ -65,7 +72,7 @@ def bench_paper(*, repeats: int, num_points: int = 20480) -> dict[str, float]:
     with torch.no_grad():
         for _ in range(repeats):
             t0 = time.perf_counter()
-            neigh, centers = model.group(points)
+            neigh, centers = _group(points, cfg)
             t1 = time.perf_counter()
             model.encode_image(image)
             t2 = time.perf_counter()

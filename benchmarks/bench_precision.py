@@ -16,7 +16,7 @@ import time
 import torch
 
 from models.i2ploc import build_model
-from models.losses import I2PLoss
+from models.losses import build_loss
 from orchestrator.config import resolve_config
 from orchestrator.train import autocast, bf16_pays_on_cpu, build_optimizer
 
@@ -25,7 +25,7 @@ def step_times(*, preset: str, precision: str, steps: int, device: torch.device)
     cfg = resolve_config(preset=preset)
     torch.manual_seed(0)
     model = build_model(cfg.model).to(device)
-    loss_fn = I2PLoss(cfg.loss).to(device)
+    loss_fn = build_loss(cfg.loss).to(device)
     opt, _ = build_optimizer(model=model, loss=loss_fn, train=cfg.train)
     b = cfg.train.batch_size
     h, w = cfg.model.image_size

@@ -1,169 +1,127 @@
-"""SaliencyI2PLoc: the dual-tower model assembled from a ModelConfig.
+"""SaliencyI2PLoc: the dual-tower model, and `build_model`, the one place a ModelConfig becomes arguments.
 
-`build_model` is the one place a ModelConfig becomes flat constructor arguments; the towers
-and the aggregator never see the config object.
+The towers, their heads and the model take flat keyword arguments; no module sees the config.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from typing import Any
 
-import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.config import ModelConfig
-from models.image_tower import ImageTower, ScoreMode, TowerFeatures, read_checkpoint
-from models.netvlad import NetVLAD
-from models.point_tower import PointTower, group_points
+from models.image_tower import ImageTower, read_checkpoint
+from models.point_tower import PointTower
+from models.saliency import TowerOutput
+from models.transformer import ScoreMode
 
 log = logging.getLogger(__name__)
 
-
-@dataclass
-class TowerOutput:
-    descriptor: Tensor  # (B, D_g), L2-normalised
-    tokens: Tensor  # (B, N, D) local features that were aggregated
-    saliency: Tensor | None  # (B, N) weights used in NetVLAD (None when saliency is off)
-    assignment: Tensor  # (B, N, K) NetVLAD soft assignment
-    grid: tuple[int, int] | None  # (h, w) token grid of the image tower (None for points)
-
-
-def saliency_weights(scores: Tensor, *, heads: str, weighting: str) -> Tensor:
-    """Per-head last-block attention (B, heads, N) -> NetVLAD weights (B, N).
-
-    "normalized": weights with mean 1 over the tokens, so uniform attention is plain NetVLAD
-    exactly and only the relative attention matters. "sigmoid" [code]: sigmoid of the score.
-    """
-    s = scores.mean(dim=1) if heads == "mean" else scores.sum(dim=1)  # (B, N)
-    if weighting == "normalized":
-        # Attention is non-negative and sums to > 0 over tokens; the clamp only guards underflow.
-        return s / s.mean(dim=-1, keepdim=True).clamp_min(torch.finfo(s.dtype).tiny)
-    return torch.sigmoid(s)
+# State-dict prefixes of checkpoints written before the aggregators moved into the towers' heads.
+_LEGACY_PREFIXES = {"image_aggregator.": "image_tower.head.netvlad.", "point_aggregator.": "point_tower.head.netvlad."}
 
 
 class SaliencyI2PLoc(nn.Module):
-    def __init__(self, cfg: ModelConfig) -> None:
+    """An image tower and a point tower, each ending in its own aggregator (not shared [paper])."""
+
+    def __init__(self, *, image_tower: ImageTower, point_tower: PointTower, point_tokens: int, group_size: int) -> None:
         super().__init__()
-        self.cfg = cfg
-        self.image_tower = ImageTower(
-            image_size=cfg.image_size,
-            tokenizer=cfg.image_tokenizer,
-            patch_size=cfg.patch_size,
-            dim=cfg.image_dim,
-            depth=cfg.image_depth,
-            heads=cfg.image_heads,
-            mlp_ratio=cfg.mlp_ratio,
-            trainable_blocks=cfg.image_trainable_blocks,
-            pool_grid=cfg.spherical_pool_grid,
-        )
-        self.point_tower = PointTower(
-            widths=cfg.pointnet_widths,
-            tokenizer_l2=cfg.point_tokenizer_l2,
-            dim=cfg.point_dim,
-            depth=cfg.point_depth,
-            heads=cfg.point_heads,
-            mlp_ratio=cfg.mlp_ratio,
-            cls_token=cfg.point_cls_token,
-        )
-        # One aggregator per tower, not shared [paper].
-        self.image_aggregator = NetVLAD(
-            dim=cfg.image_dim, clusters=cfg.clusters, out_dim=cfg.descriptor_dim, variant=cfg.aggregator
-        )
-        self.point_aggregator = NetVLAD(
-            dim=cfg.point_dim, clusters=cfg.clusters, out_dim=cfg.descriptor_dim, variant=cfg.aggregator
-        )
-
-    @property
-    def _score_mode(self) -> ScoreMode:
-        if not self.cfg.saliency:
-            return "none"
-        return "attention" if self.cfg.saliency_source == "attention" else "detached"
-
-    def group(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """points (B, N, 3) -> (neighborhoods (B, G, k, 3), centers (B, G, 3)) with this model's G and k."""
-        return group_points(points, num_groups=self.cfg.point_tokens, group_size=self.cfg.group_size)
+        self.image_tower = image_tower
+        self.point_tower = point_tower
+        self.point_tokens = point_tokens  # G and k the point input must have (checked per call)
+        self.group_size = group_size
+        self._register_load_state_dict_pre_hook(_rename_legacy_keys)
 
     def encode_image(self, image: Tensor) -> TowerOutput:
         """image (B, 3, H, W), normalised -> TowerOutput."""
-        h, w = self.cfg.image_size
-        if image.ndim != 4 or tuple(image.shape[1:]) != (3, h, w):
-            raise ValueError(f"image must be (B, 3, {h}, {w}), got shape {tuple(image.shape)}")
-        feats = self.image_tower(image, scores=self._score_mode)
-        return self._aggregate(feats, self.image_aggregator, l2=self.cfg.image_token_l2)
+        return self.image_tower(image)
 
     def encode_points(self, neighborhoods: Tensor, centers: Tensor) -> TowerOutput:
         """neighborhoods (B, G, k, 3) centred, centers (B, G, 3) -> TowerOutput."""
-        g, k = self.cfg.point_tokens, self.cfg.group_size
+        g, k = self.point_tokens, self.group_size
         if neighborhoods.ndim != 4 or tuple(neighborhoods.shape[1:]) != (g, k, 3):
             raise ValueError(
                 f"neighborhoods must be (B, {g}, {k}, 3) for point_tokens={g}, group_size={k}, "
                 f"got shape {tuple(neighborhoods.shape)}"
             )
-        feats = self.point_tower(neighborhoods, centers, scores=self._score_mode)
-        return self._aggregate(feats, self.point_aggregator, l2=False)
+        return self.point_tower(neighborhoods, centers)
 
     def forward(self, image: Tensor, neighborhoods: Tensor, centers: Tensor) -> tuple[TowerOutput, TowerOutput]:
         return self.encode_image(image), self.encode_points(neighborhoods, centers)
 
-    def _aggregate(self, feats: TowerFeatures, aggregator: NetVLAD, *, l2: bool) -> TowerOutput:
-        tokens, scores = feats.tokens, feats.scores
-        if feats.has_cls and not self.cfg.aggregate_cls:
-            tokens = tokens[:, 1:]
-            scores = scores[..., 1:] if scores is not None else None
-        if l2:
-            tokens = F.normalize(tokens, dim=-1)
-        weights = None
-        if scores is not None:
-            weights = saliency_weights(scores, heads=self.cfg.saliency_heads, weighting=self.cfg.saliency_weighting)
-        descriptor, assignment = aggregator(tokens, weights)
-        return TowerOutput(descriptor=descriptor, tokens=tokens, saliency=weights, assignment=assignment, grid=feats.grid)
-
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
-        """Trainable parameters per optimiser group: "image" (ViT), "point" (encoder), "aggregator" (both)."""
+        """Trainable parameters per optimiser group: "image" (ViT), "point" (encoder), "aggregator" (both heads)."""
+        heads = {id(p) for t in (self.image_tower, self.point_tower) for p in t.head.parameters()}
 
-        def trainable(*modules: nn.Module) -> list[nn.Parameter]:
-            return [p for m in modules for p in m.parameters() if p.requires_grad]
+        def trainable(module: nn.Module, *, head: bool) -> list[nn.Parameter]:
+            return [p for p in module.parameters() if p.requires_grad and (id(p) in heads) == head]
 
         return {
-            "image": trainable(self.image_tower),
-            "point": trainable(self.point_tower),
-            "aggregator": trainable(self.image_aggregator, self.point_aggregator),
+            "image": trainable(self.image_tower, head=False),
+            "point": trainable(self.point_tower, head=False),
+            "aggregator": trainable(self.image_tower, head=True) + trainable(self.point_tower, head=True),
         }
+
+
+def _rename_legacy_keys(state: dict[str, Any], prefix: str, *args: Any) -> None:
+    for key in [k for k in state if k.startswith(prefix)]:
+        rest = key[len(prefix):]
+        for old, new in _LEGACY_PREFIXES.items():
+            if rest.startswith(old):
+                state[prefix + new + rest[len(old):]] = state.pop(key)
+
+
+def score_mode(cfg: ModelConfig) -> ScoreMode:
+    """What the last block hands the heads: nothing (Attn off), its attention, or the [code] proxy."""
+    if not cfg.saliency:
+        return "none"
+    return "attention" if cfg.saliency_source == "attention" else "code_proxy"
 
 
 def build_model(cfg: ModelConfig) -> SaliencyI2PLoc:
     """The model of `cfg`; loads `cfg.pretrained` into the image tower if set (strict, names dropped keys)."""
     # Read the file first: a wrong path fails before the (large) model is built.
     state = read_checkpoint(cfg.pretrained) if cfg.pretrained else None
-    model = SaliencyI2PLoc(cfg)
+    scores = score_mode(cfg)
+    head = dict(score_heads=cfg.saliency_heads, score_weighting=cfg.saliency_weighting,
+                aggregate_cls=cfg.aggregate_cls, clusters=cfg.clusters, out_dim=cfg.descriptor_dim,
+                aggregator=cfg.aggregator)
+    image_tower = ImageTower(
+        image_size=cfg.image_size, tokenizer=cfg.image_tokenizer, patch_size=cfg.patch_size, dim=cfg.image_dim,
+        depth=cfg.image_depth, heads=cfg.image_heads, mlp_ratio=cfg.mlp_ratio,
+        trainable_blocks=cfg.image_trainable_blocks, pool_grid=cfg.spherical_pool_grid, scores=scores,
+        token_l2=cfg.image_token_l2, **head,
+    )
+    point_tower = PointTower(
+        widths=cfg.pointnet_widths, tokenizer_l2=cfg.point_tokenizer_l2, dim=cfg.point_dim, depth=cfg.point_depth,
+        heads=cfg.point_heads, mlp_ratio=cfg.mlp_ratio, cls_token=cfg.point_cls_token, scores=scores, **head,
+    )
+    model = SaliencyI2PLoc(image_tower=image_tower, point_tower=point_tower, point_tokens=cfg.point_tokens,
+                           group_size=cfg.group_size)
     if state is not None:
         model.image_tower.load_timm_state_dict(state, source=cfg.pretrained)
     return model
 
 
-def _count(module: nn.Module) -> dict[str, int]:
-    params = list(module.parameters())
+def _count(params: list[nn.Parameter]) -> dict[str, int]:
     return {"trainable": sum(p.numel() for p in params if p.requires_grad), "total": sum(p.numel() for p in params)}
 
 
 def model_summary(model: SaliencyI2PLoc) -> dict[str, Any]:
     """Parameter counts per module, tokens per tower and descriptor size (plain data, for the CLI)."""
-    cfg = model.cfg
-    modules = {
-        "image_encoder": _count(model.image_tower),
-        "image_aggregator": _count(model.image_aggregator),
-        "point_encoder": _count(model.point_tower),
-        "point_aggregator": _count(model.point_aggregator),
-    }
+    modules = {}
+    for name, tower in (("image", model.image_tower), ("point", model.point_tower)):
+        head = {id(p) for p in tower.head.parameters()}
+        modules[f"{name}_encoder"] = _count([p for p in tower.parameters() if id(p) not in head])
+        modules[f"{name}_aggregator"] = _count(list(tower.head.parameters()))
 
     def add(*names: str) -> dict[str, int]:
         return {k: sum(modules[n][k] for n in names) for k in ("trainable", "total")}
 
     grid = model.image_tower.grid_size
-    keep_cls = int(cfg.aggregate_cls)
+    image_cls = int(model.image_tower.head.aggregate_cls)
+    point_cls = int(model.point_tower.head.aggregate_cls and model.point_tower.has_cls)
     return {
         "modules": modules,
         "towers": {
@@ -173,10 +131,10 @@ def model_summary(model: SaliencyI2PLoc) -> dict[str, Any]:
         "total": add(*modules),
         "tokens": {
             # Aggregated local features per sample (the transformer sees one more with a CLS).
-            "image": grid[0] * grid[1] + keep_cls,
-            "point": cfg.point_tokens + (keep_cls if cfg.point_cls_token else 0),
+            "image": grid[0] * grid[1] + image_cls,
+            "point": model.point_tokens + point_cls,
         },
         "image_grid": list(grid),
-        "group_size": cfg.group_size,
-        "descriptor_dim": cfg.descriptor_dim,
+        "group_size": model.group_size,
+        "descriptor_dim": model.image_tower.head.netvlad.out_dim,
     }

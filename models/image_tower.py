@@ -1,9 +1,11 @@
-"""Image tower: a timm ViT over the panorama with a patch or spherical-CNN tokenizer.
+"""Image tower: a timm ViT over the panorama with a patch or spherical-CNN tokenizer, and its head.
 
 The module layout (patch_embed, cls_token, pos_embed, blocks, norm) is timm's
 `VisionTransformer`, so a timm ViT state dict loads key for key (`load_timm_state_dict`).
-The last block can also hand back its attention for saliency-guided aggregation; every other
-block runs timm's attention on `F.scaled_dot_product_attention`.
+As in timm, `forward_features` gives the tokens (and the last block's saliency scores) and
+`forward_head` the global descriptor (saliency-weighted NetVLAD, `models.saliency`).
+Every block runs timm's attention on `F.scaled_dot_product_attention`, except a last block
+asked for its attention scores.
 """
 
 from __future__ import annotations
@@ -11,99 +13,29 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Literal
 
 import torch
 from timm.layers import PatchEmbed, resample_abs_pos_embed, trunc_normal_
-from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
+from models.saliency import SaliencyHead, TowerOutput
 from models.spherical import SphericalStem
+from models.transformer import (
+    ScoreMode,
+    TowerFeatures,
+    code_proxy_scores,
+    init_transformer_weights,
+    make_block,
+    run_blocks,
+)
 
 log = logging.getLogger(__name__)
-
-# What the last block hands back for saliency: nothing, its attention (with gradient) or the
-# same attention detached ([code]: the released code computes its proxy without gradient).
-ScoreMode = Literal["none", "attention", "detached"]
-
 
 class CheckpointError(ValueError):
     """A pretrained checkpoint that is missing, unreadable or does not fit the model (one line)."""
 
-
-@dataclass
-class TowerFeatures:
-    tokens: Tensor  # (B, T, D) final-norm tokens; the class token first when has_cls
-    scores: Tensor | None  # (B, heads, T) last-block attention per token (None unless asked for)
-    has_cls: bool
-    grid: tuple[int, int] | None  # (h, w) token grid of an image tower
-
-
-def make_block(*, dim: int, heads: int, mlp_ratio: float, qkv_bias: bool, norm_eps: float) -> Block:
-    block = Block(
-        dim=dim,
-        num_heads=heads,
-        mlp_ratio=mlp_ratio,
-        qkv_bias=qkv_bias,
-        norm_layer=partial(nn.LayerNorm, eps=norm_eps),
-    )
-    # timm picks fused attention from an environment variable; we want SDPA regardless.
-    block.attn.fused_attn = True
-    return block
-
-
-def block_with_attention(block: Block, x: Tensor, *, has_cls: bool, detach: bool) -> tuple[Tensor, Tensor]:
-    """One timm `Block` with explicit softmax(QK^T / sqrt(d)) attention, also returning per-token scores.
-
-    Scores (B, heads, N): with a class token, the CLS row (how much CLS attends to each token);
-    without one, the column mean (the attention each token receives, averaged over queries).
-    """
-    attn_mod = block.attn
-    h = block.norm1(x)
-    b, n, c = h.shape
-    qkv = attn_mod.qkv(h).reshape(b, n, 3, attn_mod.num_heads, attn_mod.head_dim).permute(2, 0, 3, 1, 4)
-    q, k, v = qkv.unbind(0)  # (B, heads, N, d)
-    q, k = attn_mod.q_norm(q), attn_mod.k_norm(k)
-    attn = torch.softmax((q * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)  # (B, heads, N, N)
-    src = attn.detach() if detach else attn
-    scores = src[:, :, 0, :] if has_cls else src.mean(dim=2)
-    out = attn_mod.attn_drop(attn) @ v  # (B, heads, N, d)
-    out = out.transpose(1, 2).reshape(b, n, attn_mod.attn_dim)
-    out = attn_mod.proj_drop(attn_mod.proj(attn_mod.norm(out)))
-    x = x + block.drop_path1(block.ls1(out))
-    x = x + block.drop_path2(block.ls2(block.mlp(block.norm2(x))))
-    return x, scores
-
-
-def run_blocks(
-    blocks: Sequence[Block], x: Tensor, *, pos: Tensor | None, scores: ScoreMode, has_cls: bool
-) -> tuple[Tensor, Tensor | None]:
-    """Run the blocks (adding `pos` before each one when given); the last one yields scores if asked."""
-    out_scores = None
-    last = len(blocks) - 1
-    for i, block in enumerate(blocks):
-        if pos is not None:
-            x = x + pos
-        if i == last and scores != "none":
-            x, out_scores = block_with_attention(block, x, has_cls=has_cls, detach=scores == "detached")
-        else:
-            x = block(x)
-    return x, out_scores
-
-
-def init_transformer_weights(module: nn.Module) -> None:
-    # timm's ViT init: truncated normal linears with zero bias, unit LayerNorms.
-    for m in module.modules():
-        if isinstance(m, nn.Linear):
-            trunc_normal_(m.weight, std=0.02)
-            if m.bias is not None:
-                nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.LayerNorm):
-            nn.init.ones_(m.weight)
-            nn.init.zeros_(m.bias)
 
 
 class ImageTower(nn.Module):
@@ -119,12 +51,22 @@ class ImageTower(nn.Module):
         mlp_ratio: float,
         trainable_blocks: int,
         pool_grid: tuple[int, int] | None,
+        scores: ScoreMode,
+        score_heads: Literal["mean", "sum"],
+        score_weighting: Literal["normalized", "sigmoid"],
+        aggregate_cls: bool,
+        token_l2: bool,
+        clusters: int,
+        out_dim: int,
+        aggregator: Literal["netvlad", "loupe"],
     ) -> None:
         super().__init__()
         if not 0 <= trainable_blocks <= depth:
             raise ValueError(f"trainable_blocks must be in [0, depth={depth}], got {trainable_blocks=}")
         self.tokenizer = tokenizer
+        self.image_size = tuple(image_size)
         self.dim = dim
+        self.scores = scores
         if tokenizer == "patch":
             if pool_grid is not None:
                 raise ValueError("pool_grid applies to the spherical tokenizer only")
@@ -147,22 +89,43 @@ class ImageTower(nn.Module):
         # norm stay trainable, so gradients still flow through the frozen blocks.
         for block in self.blocks[: depth - trainable_blocks]:
             block.requires_grad_(False)
+        # Built after the transformer init: NetVLAD initialises its own layers.
+        self.head = SaliencyHead(dim=dim, clusters=clusters, out_dim=out_dim, variant=aggregator, heads=score_heads,
+                                 weighting=score_weighting, aggregate_cls=aggregate_cls, token_l2=token_l2)
 
-    def forward(self, image: Tensor, *, scores: ScoreMode = "none") -> TowerFeatures:
+    def forward_features(self, image: Tensor, *, scores: ScoreMode | None = None) -> TowerFeatures:
+        """image (B, 3, H, W), normalised -> final-norm tokens (CLS first) and, unless the score mode
+        (default: the tower's own) is "none", per-head saliency scores."""
+        h, w = self.image_size
+        if image.ndim != 4 or tuple(image.shape[1:]) != (3, h, w):
+            raise ValueError(f"image must be (B, 3, {h}, {w}), got shape {tuple(image.shape)}")
+        mode = self.scores if scores is None else scores
         tokens = self.patch_embed(image) if self.tokenizer == "patch" else self.stem(image)  # (B, h*w, D)
         x = torch.cat([self.cls_token.expand(tokens.shape[0], -1, -1), tokens], dim=1) + self.pos_embed
-        x, s = run_blocks(self.blocks, x, pos=None, scores=scores, has_cls=True)
-        return TowerFeatures(tokens=self.norm(x), scores=s, has_cls=True, grid=self.grid_size)
+        x, s = run_blocks(self.blocks, x, pos=None, scores=mode, has_cls=True)
+        x = self.norm(x)
+        if mode == "code_proxy":
+            s = code_proxy_scores(self.blocks[-1], x, has_cls=True)
+        return TowerFeatures(tokens=x, scores=s, has_cls=True, grid=self.grid_size)
+
+    def forward_head(self, feats: TowerFeatures) -> TowerOutput:
+        return self.head(feats)
+
+    def forward(self, image: Tensor) -> TowerOutput:
+        return self.forward_head(self.forward_features(image))
 
     def load_timm_state_dict(self, state: Mapping[str, Tensor], *, source: str) -> dict[str, list[str]]:
         """Copy a timm ViT state dict in, strictly: every key must fit except the ones we drop on purpose.
 
-        Dropped: the classifier (`head.*`) and, with the spherical tokenizer, the patch embedding
-        (the stem starts from random weights [code]). The position table is resampled to the
+        Dropped: the checkpoint's classifier (`head.*`; our `head` is the aggregator and keeps
+        its init) and, with the spherical tokenizer, the patch embedding (the stem starts from
+        random weights [code]). The position table is resampled to the
         token grid (bicubic, antialiased, CLS position kept). Returns {"dropped": [...],
         "fresh": [...]} (fresh = our keys the checkpoint cannot provide, e.g. the stem).
         """
-        own = self.state_dict()
+        # Our own `head.*` is the aggregator, which no ViT checkpoint has: it keeps its init.
+        current = self.state_dict()
+        own = {k: v for k, v in current.items() if not k.startswith("head.")}
         drop_prefixes = ("head.",) + (("patch_embed.",) if self.tokenizer == "spherical" else ())
         fresh_prefixes = ("stem.",) if self.tokenizer == "spherical" else ()
         dropped = sorted(k for k in state if k.startswith(drop_prefixes))
@@ -191,6 +154,7 @@ class ImageTower(nn.Module):
             new[key] = value.to(dtype=target.dtype)
         if wrong:
             raise CheckpointError(f"{source}: wrong shapes: {_names(wrong)}")
+        new.update({k: v for k, v in current.items() if k.startswith("head.")})
         self.load_state_dict(new, strict=True)
         if dropped:
             log.info("pretrained %s: dropped %d keys on purpose: %s", source, len(dropped), ", ".join(dropped))

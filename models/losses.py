@@ -2,7 +2,8 @@
 
 Relation terms compare a (B, B) (or (B, B, B) for angles) relation computed within the image
 batch with the same relation within the point batch. The pure functions below compute the
-relations; :class:`I2PLoss` maps a :class:`LossConfig` onto them.
+relations; :class:`I2PLoss` combines them from flat keyword arguments and `build_loss` maps a
+:class:`LossConfig` onto those.
 """
 
 from __future__ import annotations
@@ -134,40 +135,62 @@ class I2PLoss(nn.Module):
     (for reporting) and not added to the total.
     """
 
-    def __init__(self, cfg: LossConfig) -> None:
+    def __init__(
+        self,
+        *,
+        infonce: Literal["one_way", "symmetric", "joint"],
+        temperature: float,
+        learnable_temperature: bool,
+        euc_weight: float,
+        hyp_weight: float,
+        angle_weight: float,
+        euc_relation: Literal["dot", "distance"],
+        hyp_curvature: float,
+        relation_loss: Literal["mse", "smooth_l1"],
+    ) -> None:
         super().__init__()
-        self.cfg = cfg
-        if cfg.learnable_temperature:
+        if temperature <= 0 or hyp_curvature <= 0 or min(euc_weight, hyp_weight, angle_weight) < 0:
+            raise ValueError(f"temperature and hyp_curvature must be > 0 and weights >= 0, got {temperature=} "
+                             f"{hyp_curvature=} {euc_weight=} {hyp_weight=} {angle_weight=}")
+        self.infonce_form = infonce
+        self.initial_temperature = temperature
+        self.euc_weight, self.hyp_weight, self.angle_weight = euc_weight, hyp_weight, angle_weight
+        self.euc_relation, self.hyp_curvature, self.relation_loss = euc_relation, hyp_curvature, relation_loss
+        if learnable_temperature:
             # Log-parameterised so that tau stays positive under any gradient step.
-            self.log_temperature: nn.Parameter | None = nn.Parameter(torch.tensor(math.log(cfg.temperature)))
+            self.log_temperature: nn.Parameter | None = nn.Parameter(torch.tensor(math.log(temperature)))
         else:
             self.log_temperature = None
 
     @property
     def temperature(self) -> Tensor | float:
         if self.log_temperature is None:
-            return self.cfg.temperature
+            return self.initial_temperature
         # Never clamp below the configured start value, or its gradient would be cut at step 0.
-        floor = math.log(min(MIN_LEARNED_TEMPERATURE, self.cfg.temperature))
+        floor = math.log(min(MIN_LEARNED_TEMPERATURE, self.initial_temperature))
         return self.log_temperature.clamp_min(floor).exp()
 
     def forward(self, img: Tensor, pc: Tensor) -> dict[str, Tensor]:
         """img, pc (B, D) L2-normalised descriptors -> {"total", "infonce", "euc", "hyp", "angle"}."""
         if img.shape != pc.shape or img.ndim != 2:
             raise ValueError(f"img and pc must both be (B, D), got {tuple(img.shape)} and {tuple(pc.shape)}")
-        cfg = self.cfg
-        out = {"infonce": infonce(img=img, pc=pc, temperature=self.temperature, form=cfg.infonce)}
+        out = {"infonce": infonce(img=img, pc=pc, temperature=self.temperature, form=self.infonce_form)}
         total = out["infonce"]
         terms = (
-            ("euc", cfg.euc_weight, lambda x: euclidean_relation(x, kind=cfg.euc_relation)),
-            ("hyp", cfg.hyp_weight, lambda x: hyperbolic_relation(x, c=cfg.hyp_curvature)),
-            ("angle", cfg.angle_weight, angle_relation),
+            ("euc", self.euc_weight, lambda x: euclidean_relation(x, kind=self.euc_relation)),
+            ("hyp", self.hyp_weight, lambda x: hyperbolic_relation(x, c=self.hyp_curvature)),
+            ("angle", self.angle_weight, angle_relation),
         )
         for name, weight, relation in terms:
             with torch.set_grad_enabled(torch.is_grad_enabled() and weight > 0):
-                value = relation_distance(relation(img), relation(pc), loss=cfg.relation_loss)
+                value = relation_distance(relation(img), relation(pc), loss=self.relation_loss)
             out[name] = value
             if weight > 0:
                 total = total + weight * value
         out["total"] = total
         return out
+
+
+def build_loss(cfg: LossConfig) -> I2PLoss:
+    """The loss of `cfg` (the one place a LossConfig becomes arguments)."""
+    return I2PLoss(**cfg.model_dump())

@@ -1,69 +1,28 @@
-"""Point tower: FPS + kNN grouping, mini-PointNet tokenizer, transformer (METHOD.md section 2).
+"""Point tower: mini-PointNet tokenizer, transformer and its head (METHOD.md section 2).
 
-Grouping is plain torch (no compiled extension), so it runs on CPU and GPU alike and is
-deterministic: FPS starts at index 0 and argmax ties resolve to the lowest index.
+Its input is already grouped: FPS centres and their kNN neighbourhoods, computed by the data
+path (`orchestrator.data.grouping`, inside the loader workers and cached on disk).
+As in timm, `forward_features` gives the tokens (and saliency scores), `forward_head` the descriptor.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from timm.layers import trunc_normal_
 from torch import Tensor, nn
 
-from models.image_tower import ScoreMode, TowerFeatures, init_transformer_weights, make_block, run_blocks
-
-
-def farthest_point_sample(points: Tensor, *, num_samples: int) -> Tensor:
-    """points (B, N, 3) -> indices (B, G) of farthest point sampling, starting at index 0."""
-    b, n, _ = points.shape
-    if not 1 <= num_samples <= n:
-        raise ValueError(f"num_samples must be in [1, N={n}], got {num_samples=}")
-    idx = torch.zeros(b, num_samples, dtype=torch.long, device=points.device)
-    # Squared distance of each point to the nearest chosen centre so far.
-    nearest = torch.full((b, n), float("inf"), dtype=points.dtype, device=points.device)
-    batch = torch.arange(b, device=points.device)
-    current = torch.zeros(b, dtype=torch.long, device=points.device)
-    for i in range(num_samples):
-        idx[:, i] = current
-        centre = points[batch, current].unsqueeze(1)  # (B, 1, 3)
-        nearest = torch.minimum(nearest, ((points - centre) ** 2).sum(-1))
-        current = nearest.argmax(dim=1)  # first index among ties
-    return idx
-
-
-def knn_indices(points: Tensor, centre_idx: Tensor, *, k: int, chunk: int = 512) -> Tensor:
-    """Exact k nearest neighbours of the chosen centres: (B, N, 3), (B, G) -> (B, G, k), nearest first.
-
-    The centre itself is forced into its own group (first slot) even when duplicate points tie
-    with it. Distances are computed in chunks of centres so that memory stays O(chunk * N).
-    """
-    b, n, _ = points.shape
-    if not 1 <= k <= n:
-        raise ValueError(f"group size k must be in [1, N={n}], got {k=}")
-    batch = torch.arange(b, device=points.device).unsqueeze(1)
-    out = []
-    for start in range(0, centre_idx.shape[1], chunk):
-        cid = centre_idx[:, start : start + chunk]  # (B, g)
-        centres = points[batch, cid]  # (B, g, 3)
-        # The mm-based cdist shortcut loses precision on near ties; exact kNN wants the direct form.
-        d = torch.cdist(centres, points, compute_mode="donot_use_mm_for_euclid_dist")  # (B, g, N)
-        d.scatter_(2, cid.unsqueeze(-1), -1.0)  # the centre wins every tie
-        out.append(d.topk(k, dim=2, largest=False, sorted=True).indices)
-    return torch.cat(out, dim=1)
-
-
-def group_points(points: Tensor, *, num_groups: int, group_size: int) -> tuple[Tensor, Tensor]:
-    """points (B, N, 3) -> (neighborhoods (B, G, k, 3) centred on their centre, centers (B, G, 3));
-    FPS deterministic (starts at index 0), exact kNN, centre included."""
-    if points.ndim != 3 or points.shape[-1] != 3:
-        raise ValueError(f"points must be (B, N, 3), got shape {tuple(points.shape)}")
-    centre_idx = farthest_point_sample(points, num_samples=num_groups)
-    neighbour_idx = knn_indices(points, centre_idx, k=group_size)  # (B, G, k)
-    batch = torch.arange(points.shape[0], device=points.device).view(-1, 1, 1)
-    centers = points[batch[:, :, 0], centre_idx]  # (B, G, 3)
-    neighborhoods = points[batch, neighbour_idx] - centers.unsqueeze(2)  # (B, G, k, 3)
-    return neighborhoods, centers
+from models.saliency import SaliencyHead, TowerOutput
+from models.transformer import (
+    ScoreMode,
+    TowerFeatures,
+    code_proxy_scores,
+    init_transformer_weights,
+    make_block,
+    run_blocks,
+)
 
 
 class MiniPointNet(nn.Module):
@@ -107,8 +66,16 @@ class PointTower(nn.Module):
         heads: int,
         mlp_ratio: float,
         cls_token: bool,
+        scores: ScoreMode,
+        score_heads: Literal["mean", "sum"],
+        score_weighting: Literal["normalized", "sigmoid"],
+        aggregate_cls: bool,
+        clusters: int,
+        out_dim: int,
+        aggregator: Literal["netvlad", "loupe"],
     ) -> None:
         super().__init__()
+        self.scores = scores
         self.tokenizer = MiniPointNet(widths=widths, dim=dim, l2=tokenizer_l2)
         # [code] position of the group centre, added before every block.
         self.pos_mlp = nn.Sequential(nn.Linear(3, 128), nn.GELU(), nn.Linear(128, dim))
@@ -125,8 +92,14 @@ class PointTower(nn.Module):
         if cls_token:
             trunc_normal_(self.cls_token, std=0.02)
             trunc_normal_(self.cls_pos, std=0.02)
+        # Built after the transformer init: NetVLAD initialises its own layers.
+        self.head = SaliencyHead(dim=dim, clusters=clusters, out_dim=out_dim, variant=aggregator, heads=score_heads,
+                                 weighting=score_weighting, aggregate_cls=aggregate_cls, token_l2=False)
 
-    def forward(self, neighborhoods: Tensor, centers: Tensor, *, scores: ScoreMode = "none") -> TowerFeatures:
+    def forward_features(self, neighborhoods: Tensor, centers: Tensor, *, scores: ScoreMode | None = None
+                         ) -> TowerFeatures:
+        """neighborhoods (B, G, k, 3) centred, centers (B, G, 3) -> final-norm tokens (CLS first when
+        there is one) and, unless the score mode (default: the tower's own) is "none", saliency scores."""
         if neighborhoods.ndim != 4 or neighborhoods.shape[-1] != 3 or centers.shape != neighborhoods.shape[:2] + (3,):
             raise ValueError(
                 f"expected neighborhoods (B, G, k, 3) and centers (B, G, 3), got {tuple(neighborhoods.shape)} "
@@ -138,5 +111,15 @@ class PointTower(nn.Module):
             b = x.shape[0]
             x = torch.cat([self.cls_token.expand(b, -1, -1), x], dim=1)
             pos = torch.cat([self.cls_pos.expand(b, -1, -1), pos], dim=1)
-        x, s = run_blocks(self.blocks, x, pos=pos, scores=scores, has_cls=self.has_cls)
-        return TowerFeatures(tokens=self.norm(x), scores=s, has_cls=self.has_cls, grid=None)
+        mode = self.scores if scores is None else scores
+        x, s = run_blocks(self.blocks, x, pos=pos, scores=mode, has_cls=self.has_cls)
+        x = self.norm(x)
+        if mode == "code_proxy":  # [code] from the output tokens, without positions
+            s = code_proxy_scores(self.blocks[-1], x, has_cls=self.has_cls)
+        return TowerFeatures(tokens=x, scores=s, has_cls=self.has_cls, grid=None)
+
+    def forward_head(self, feats: TowerFeatures) -> TowerOutput:
+        return self.head(feats)
+
+    def forward(self, neighborhoods: Tensor, centers: Tensor) -> TowerOutput:
+        return self.forward_head(self.forward_features(neighborhoods, centers))

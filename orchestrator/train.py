@@ -36,7 +36,7 @@ from rich.progress import (
 from torch.utils.data import DataLoader, Dataset
 
 from models.i2ploc import SaliencyI2PLoc, build_model
-from models.losses import I2PLoss
+from models.losses import I2PLoss, build_loss
 from orchestrator import evaluate
 from orchestrator.config import RunConfig, TrainConfig, config_hash
 from orchestrator.log import console
@@ -383,7 +383,7 @@ def train(
 
     seed_everything(tc.seed)
     model = build_model(cfg.model).to(dev)  # initial weights are a function of the seed
-    loss_fn = I2PLoss(cfg.loss).to(dev)
+    loss_fn = build_loss(cfg.loss).to(dev)
     optimizer, specs = build_optimizer(model=model, loss=loss_fn, train=tc)
     n_batches = len(datasets.train) // tc.batch_size  # drop_last: InfoNCE needs >= 2 pairs per batch
     if n_batches == 0:

@@ -1,6 +1,6 @@
 """Point grouping (FPS centres + exact kNN) in numpy/open3d, run inside DataLoader workers.
 
-Same contract as the model's torch `models.point_tower.group_points`, for one cloud:
+The one grouping of the project (the model takes grouped input), for one cloud:
 points (N, 3) -> neighbourhoods (G, k, 3) centred on their centre, centres (G, 3); FPS starts at
 index 0; kNN is exact and every group holds its own centre (as its first member).
 
@@ -68,3 +68,11 @@ def group_points(
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """points (N, 3) -> (neighbourhoods (G, k, 3) centred on their centre, centres (G, 3))."""
     return gather_groups(points, group_indices(points, num_groups=num_groups, group_size=group_size))
+
+
+def group_batch(
+    points: NDArray[np.floating], *, num_groups: int, group_size: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """`group_points` per cloud of a batch: (B, N, 3) -> ((B, G, k, 3), (B, G, 3)), for tests and benchmarks."""
+    pairs = [group_points(p, num_groups=num_groups, group_size=group_size) for p in np.asarray(points)]
+    return np.stack([n for n, _ in pairs]), np.stack([c for _, c in pairs])

@@ -8,7 +8,10 @@ import timm
 import torch
 
 from models.config import MODEL_PRESETS, ModelConfig
-from models.i2ploc import SaliencyI2PLoc, TowerOutput, build_model, model_summary, saliency_weights
+from models.i2ploc import SaliencyI2PLoc, build_model, model_summary
+from models.saliency import TowerOutput, saliency_weights
+from models.transformer import code_proxy_scores
+from orchestrator.data.grouping import group_batch
 
 TINY = MODEL_PRESETS["tiny"]
 
@@ -21,8 +24,8 @@ def _inputs(cfg: ModelConfig, model: SaliencyI2PLoc, *, batch: int = 2) -> tuple
     g = torch.Generator().manual_seed(7)
     image = torch.randn(batch, 3, *cfg.image_size, generator=g)
     points = torch.randn(batch, 256, 3, generator=g) * 10
-    neigh, centers = model.group(points)
-    return image, neigh, centers
+    neigh, centers = group_batch(points.numpy(), num_groups=cfg.point_tokens, group_size=cfg.group_size)
+    return image, torch.from_numpy(neigh), torch.from_numpy(centers)
 
 
 def _step(model: SaliencyI2PLoc, cfg: ModelConfig, *, batch: int = 2) -> tuple[TowerOutput, TowerOutput]:
@@ -60,13 +63,13 @@ def test_parameter_groups_partition_the_trainable_parameters() -> None:
     assert len(ids) == len(set(ids))
     assert set(ids) == {id(p) for p in model.parameters() if p.requires_grad}
     assert {id(p) for p in groups["aggregator"]} == {
-        id(p) for m in (model.image_aggregator, model.point_aggregator) for p in m.parameters()
+        id(p) for m in (model.image_tower.head, model.point_tower.head) for p in m.parameters()
     }
     assert all(p.requires_grad for ps in groups.values() for p in ps)
 
 
 def test_paper_preset_parameter_counts_match_the_paper() -> None:
-    s = model_summary(SaliencyI2PLoc(ModelConfig(**MODEL_PRESETS["paper"])))
+    s = model_summary(build_model(ModelConfig(**MODEL_PRESETS["paper"])))
     paper = {  # [paper Tab. 6], trainable parameters, millions
         ("modules", "image_encoder"): 8.18,
         ("modules", "image_aggregator"): 6.41,
@@ -118,14 +121,16 @@ def test_uniform_attention_reduces_to_plain_netvlad(point_cls: bool) -> None:
 
 def test_code_proxy_weights_carry_no_gradient() -> None:
     for source, grad in (("attention", True), ("code_proxy", False)):
-        model = build_model(_tiny(saliency_source=source))
-        img, pc = model(*_inputs(model.cfg, model))
+        cfg = _tiny(saliency_source=source)
+        model = build_model(cfg)
+        img, pc = model(*_inputs(cfg, model))
         assert img.saliency.requires_grad is grad and pc.saliency.requires_grad is grad
 
 
 def test_cls_in_the_aggregated_set() -> None:
-    model = build_model(_tiny(aggregate_cls=True, point_cls_token=True))
-    img, pc = model(*_inputs(model.cfg, model))
+    cfg = _tiny(aggregate_cls=True, point_cls_token=True)
+    model = build_model(cfg)
+    img, pc = model(*_inputs(cfg, model))
     assert img.tokens.shape[1] == 8 * 16 + 1 and pc.tokens.shape[1] == TINY["point_tokens"] + 1
     assert img.saliency.shape == img.tokens.shape[:2]
 
@@ -245,9 +250,9 @@ def test_paper_preset_forward_at_batch_one() -> None:
     g = torch.Generator().manual_seed(0)
     image = torch.randn(1, 3, *cfg.image_size, generator=g)
     points = torch.randn(1, 20480, 3, generator=g) * 20
+    neigh, centers = group_batch(points.numpy(), num_groups=cfg.point_tokens, group_size=cfg.group_size)
     with torch.no_grad():
-        neigh, centers = model.group(points)
-        img, pc = model(image, neigh, centers)
+        img, pc = model(image, torch.from_numpy(neigh), torch.from_numpy(centers))
     assert img.tokens.shape == (1, 2048, 384) and pc.tokens.shape == (1, 3072, 384)
     assert torch.allclose(img.descriptor.norm(dim=-1), torch.ones(1), atol=1e-5)
     assert torch.isfinite(pc.descriptor).all() and torch.isfinite(img.saliency).all()
@@ -264,3 +269,31 @@ def test_paper_preset_forward_at_batch_one() -> None:
 def test_config_rejects_tokenizer_settings_the_model_cannot_build(kw: dict[str, Any], needle: str) -> None:
     with pytest.raises(ValueError, match=needle):
         _tiny(**kw)
+
+
+def test_code_proxy_weights_come_from_the_output_tokens() -> None:
+    # The released code's full rule: proxy scores, summed over heads, sigmoid weights.
+    cfg = _tiny(saliency_source="code_proxy", saliency_heads="sum", saliency_weighting="sigmoid",
+                point_cls_token=True)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    image, neigh, centers = _inputs(cfg, model)
+    img, pc = model(image, neigh, centers)
+    for tower, out, feats in ((model.image_tower, img, model.image_tower.forward_features(image, scores="none")),
+                              (model.point_tower, pc, model.point_tower.forward_features(neigh, centers, scores="none"))):
+        proxy = code_proxy_scores(tower.blocks[-1], feats.tokens, has_cls=True)  # no positions re-added
+        assert torch.allclose(out.saliency, torch.sigmoid(proxy.sum(dim=1)[:, 1:]), atol=1e-6)
+        # Scores sum to the number of heads, so the weights sit just above sigmoid(0) = 0.5.
+        assert (out.saliency > 0.5).all() and (out.saliency < 0.6).all()
+
+
+def test_checkpoints_from_before_the_heads_moved_still_load() -> None:
+    model = build_model(_tiny())
+    old = {}
+    for key, value in model.state_dict().items():
+        for tower in ("image", "point"):
+            key = key.replace(f"{tower}_tower.head.netvlad.", f"{tower}_aggregator.")
+        old[key] = value + 1 if value.is_floating_point() else value
+    fresh = build_model(_tiny())
+    fresh.load_state_dict(old)  # strict
+    assert torch.equal(fresh.point_tower.head.netvlad.centroids, model.point_tower.head.netvlad.centroids + 1)

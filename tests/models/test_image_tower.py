@@ -10,9 +10,12 @@ import torch.nn.functional as F
 
 from models.config import ModelConfig
 from models.i2ploc import build_model
-from models.image_tower import CheckpointError, ImageTower, block_with_attention, read_checkpoint
+from models.image_tower import CheckpointError, ImageTower, read_checkpoint
+from models.transformer import block_with_attention
 
-TINY = dict(image_size=(32, 64), patch_size=8, dim=32, depth=3, heads=2, mlp_ratio=2.0, pool_grid=None)
+TINY = dict(image_size=(32, 64), patch_size=8, dim=32, depth=3, heads=2, mlp_ratio=2.0, pool_grid=None,
+            scores="none", score_heads="mean", score_weighting="normalized", aggregate_cls=False, token_l2=False,
+            clusters=4, out_dim=16, aggregator="loupe")
 # Paper-sized image tower, tiny point tower: what the pretrained tests need, and fast to build.
 PAPER_IMAGE_TINY_POINTS = dict(
     point_tokens=16, group_size=8, pointnet_widths=(8, 16, 32, 64), point_dim=32, point_depth=1, point_heads=2,
@@ -25,7 +28,8 @@ def _tower(**kw) -> ImageTower:
     return ImageTower(**{**TINY, "tokenizer": "patch", "trainable_blocks": 1, **kw})
 
 
-@pytest.mark.parametrize(("scores", "fused_calls"), [("none", 3), ("attention", 2), ("detached", 2)])
+# The [code] proxy does not reuse the forward's attention: every block stays fused.
+@pytest.mark.parametrize(("scores", "fused_calls"), [("none", 3), ("attention", 2), ("code_proxy", 3)])
 def test_sdpa_everywhere_except_a_last_block_that_reports_attention(
     monkeypatch: pytest.MonkeyPatch, scores: str, fused_calls: int
 ) -> None:
@@ -37,7 +41,7 @@ def test_sdpa_everywhere_except_a_last_block_that_reports_attention(
         return real(*args, **kwargs)
 
     monkeypatch.setattr(F, "scaled_dot_product_attention", counting)
-    feats = _tower()(torch.randn(2, 3, 32, 64), scores=scores)
+    feats = _tower().forward_features(torch.randn(2, 3, 32, 64), scores=scores)
     assert len(calls) == fused_calls
     assert (feats.scores is None) == (scores == "none")
 
@@ -61,7 +65,7 @@ def test_layout_cls_pos_embed_and_norm_eps() -> None:
     assert tower.pos_embed.shape == (1, 4 * 8 + 1, 32) and tower.cls_token.shape == (1, 1, 32)
     assert tower.norm.eps == 1e-6 and tower.blocks[0].norm1.eps == 1e-6
     assert tower.blocks[0].attn.qkv.bias is not None
-    feats = tower(torch.randn(2, 3, 32, 64))
+    feats = tower.forward_features(torch.randn(2, 3, 32, 64))
     assert feats.tokens.shape == (2, 33, 32) and feats.has_cls and feats.grid == (4, 8)
 
 
@@ -72,8 +76,10 @@ def test_freezing_keeps_the_last_blocks_and_the_embeddings_trainable(trainable: 
         assert all(p.requires_grad == (i >= 3 - trainable) for p in block.parameters())
     for p in [tower.cls_token, tower.pos_embed, *tower.patch_embed.parameters(), *tower.norm.parameters()]:
         assert p.requires_grad
-    tower(torch.randn(2, 3, 32, 64)).tokens.square().sum().backward()
+    tower.forward_features(torch.randn(2, 3, 32, 64)).tokens.square().sum().backward()
     for name, p in tower.named_parameters():
+        if name.startswith("head."):
+            continue  # the aggregator is not in this graph
         # Gradients still flow through frozen blocks to the patch embedding.
         assert (p.grad is not None) == p.requires_grad, name
         if p.requires_grad:

@@ -37,14 +37,14 @@ def _t(a: np.ndarray) -> torch.Tensor:
 
 @pytest.mark.parametrize("form", ["one_way", "symmetric", "joint"])
 def test_infonce_parity(ref, form: str) -> None:
-    loss = L.I2PLoss(LossConfig(infonce=form, temperature=0.07))
+    loss = L.build_loss(LossConfig(infonce=form, temperature=0.07))
     out = loss(_t(ref["img"]), _t(ref["pc"]))
     assert abs(out["infonce"].item() - float(ref[f"infonce_{form}_tau007"])) < ATOL
 
 
 def test_relation_term_parity_through_module(ref) -> None:
     # Distance and angle terms of the released code, reported unweighted by the module.
-    out = L.I2PLoss(LossConfig(**CODE))(_t(ref["img"]), _t(ref["pc"]))
+    out = L.build_loss(LossConfig(**CODE))(_t(ref["img"]), _t(ref["pc"]))
     assert abs(out["euc"].item() - float(ref["rel_distance_smoothl1"])) < ATOL
     assert abs(out["angle"].item() - float(ref["rel_angle_smoothl1"])) < ATOL
 
@@ -86,7 +86,7 @@ def test_hyperbolic_relation_parity(ref) -> None:
     value = F.smooth_l1_loss(released_img, ours_pc).item()
     assert abs(value - float(ref["rel_hyperbolic_smoothl1"])) < ATOL
     # And our own term differs from it only through that normaliser.
-    ours = L.I2PLoss(LossConfig(**CODE, hyp_curvature=0.1))(_t(ref["img"]), _t(ref["pc"]))["hyp"].item()
+    ours = L.build_loss(LossConfig(**CODE, hyp_curvature=0.1))(_t(ref["img"]), _t(ref["pc"]))["hyp"].item()
     assert abs(ours - F.smooth_l1_loss(ours_img, ours_pc).item()) < 1e-12
 
 
@@ -94,7 +94,7 @@ def test_hyperbolic_relation_parity(ref) -> None:
 
 
 def _total(pair, **kw) -> float:
-    return L.I2PLoss(LossConfig(**kw))(*pair)["total"].item()
+    return L.build_loss(LossConfig(**kw))(*pair)["total"].item()
 
 
 def test_infonce_forms_differ(pair) -> None:
@@ -107,8 +107,8 @@ def test_temperature_changes_loss(pair) -> None:
 
 
 def test_learnable_temperature_is_a_trained_parameter(pair) -> None:
-    fixed = L.I2PLoss(LossConfig())
-    learn = L.I2PLoss(LossConfig(learnable_temperature=True))
+    fixed = L.build_loss(LossConfig())
+    learn = L.build_loss(LossConfig(learnable_temperature=True))
     assert list(fixed.parameters()) == []
     params = list(learn.parameters())
     assert len(params) == 1
@@ -127,29 +127,29 @@ def test_learnable_temperature_is_a_trained_parameter(pair) -> None:
 
 
 def test_learnable_temperature_floor() -> None:
-    loss = L.I2PLoss(LossConfig(learnable_temperature=True))
+    loss = L.build_loss(LossConfig(learnable_temperature=True))
     with torch.no_grad():
         loss.log_temperature.fill_(-20.0)
     assert loss.temperature.item() == pytest.approx(L.MIN_LEARNED_TEMPERATURE)
 
 
 def test_euc_relation_changes_loss(pair) -> None:
-    a = L.I2PLoss(LossConfig(euc_relation="dot"))(*pair)
-    b = L.I2PLoss(LossConfig(euc_relation="distance"))(*pair)
+    a = L.build_loss(LossConfig(euc_relation="dot"))(*pair)
+    b = L.build_loss(LossConfig(euc_relation="distance"))(*pair)
     assert abs(a["euc"].item() - b["euc"].item()) > 1e-6
     assert abs(a["total"].item() - b["total"].item()) > 1e-6
 
 
 def test_relation_loss_changes_loss(pair) -> None:
-    a = L.I2PLoss(LossConfig(relation_loss="mse", angle_weight=1.0))(*pair)
-    b = L.I2PLoss(LossConfig(relation_loss="smooth_l1", angle_weight=1.0))(*pair)
+    a = L.build_loss(LossConfig(relation_loss="mse", angle_weight=1.0))(*pair)
+    b = L.build_loss(LossConfig(relation_loss="smooth_l1", angle_weight=1.0))(*pair)
     for term in ("euc", "hyp", "angle", "total"):
         assert abs(a[term].item() - b[term].item()) > 1e-8, term
 
 
 def test_curvature_changes_hyperbolic_term(pair) -> None:
-    a = L.I2PLoss(LossConfig(hyp_curvature=0.1))(*pair)
-    b = L.I2PLoss(LossConfig(hyp_curvature=1.0))(*pair)
+    a = L.build_loss(LossConfig(hyp_curvature=0.1))(*pair)
+    b = L.build_loss(LossConfig(hyp_curvature=1.0))(*pair)
     assert abs(a["hyp"].item() - b["hyp"].item()) > 1e-6
     assert abs(a["total"].item() - b["total"].item()) > 1e-6
 
@@ -157,8 +157,8 @@ def test_curvature_changes_hyperbolic_term(pair) -> None:
 @pytest.mark.parametrize("term,key", [("euc", "euc_weight"), ("hyp", "hyp_weight"), ("angle", "angle_weight")])
 def test_each_weight_scales_its_term(pair, term: str, key: str) -> None:
     zero = {"euc_weight": 0.0, "hyp_weight": 0.0, "angle_weight": 0.0}
-    off = L.I2PLoss(LossConfig(**zero))(*pair)
-    on = L.I2PLoss(LossConfig(**{**zero, key: 3.0}))(*pair)
+    off = L.build_loss(LossConfig(**zero))(*pair)
+    on = L.build_loss(LossConfig(**{**zero, key: 3.0}))(*pair)
     assert on[term].item() > 0
     # A zero-weight term is still reported (unweighted), but not added and carries no graph.
     assert off[term].item() == pytest.approx(on[term].item(), abs=1e-12)
@@ -168,7 +168,7 @@ def test_each_weight_scales_its_term(pair, term: str, key: str) -> None:
 
 def test_zero_weight_terms_carry_no_gradient(pair) -> None:
     img, pc = (t.clone().requires_grad_() for t in pair)
-    out = L.I2PLoss(LossConfig(angle_weight=0.0))(img, pc)
+    out = L.build_loss(LossConfig(angle_weight=0.0))(img, pc)
     assert not out["angle"].requires_grad
     assert out["euc"].requires_grad and out["hyp"].requires_grad
     assert set(out) == {"total", "infonce", "euc", "hyp", "angle"}
@@ -193,7 +193,7 @@ def test_gradients_finite_with_duplicate_samples(pair, form: str, dtype: torch.d
     pc = torch.cat([pc, pc[:1]]).requires_grad_()
     cfg = LossConfig(infonce=form, learnable_temperature=True, euc_relation="distance",
                      angle_weight=1.0, relation_loss="smooth_l1")
-    loss = L.I2PLoss(cfg)
+    loss = L.build_loss(cfg)
     out = loss(img, pc)
     assert all(torch.isfinite(v) for v in out.values())
     out["total"].backward()
@@ -214,7 +214,7 @@ def test_angle_relation_zero_when_index_repeats(pair) -> None:
 
 
 def test_rejects_mismatched_inputs(pair) -> None:
-    loss = L.I2PLoss(LossConfig())
+    loss = L.build_loss(LossConfig())
     with pytest.raises(ValueError, match="img and pc"):
         loss(pair[0], pair[1][:, :5])
 
@@ -223,6 +223,6 @@ def test_rejects_mismatched_inputs(pair) -> None:
 def test_batch_of_one_gives_zero_not_nan(pair, form: str) -> None:
     # No negatives and no pairs: every term is exactly 0 (a trailing batch of one must not crash).
     cfg = LossConfig(infonce=form, euc_relation="distance", angle_weight=1.0)
-    out = L.I2PLoss(cfg)(pair[0][:1], pair[1][:1])
+    out = L.build_loss(cfg)(pair[0][:1], pair[1][:1])
     for name, value in out.items():
         assert value.item() == 0.0, name

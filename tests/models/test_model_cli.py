@@ -20,8 +20,9 @@ def _summary(*args: str) -> dict:
     return json.loads(result.stdout)
 
 
-def _count(module) -> tuple[int, int]:
-    params = list(module.parameters())
+def _count(module, *, without=None) -> tuple[int, int]:
+    skip = {id(p) for p in without.parameters()} if without is not None else set()
+    params = [p for p in module.parameters() if id(p) not in skip]
     return sum(p.numel() for p in params if p.requires_grad), sum(p.numel() for p in params)
 
 
@@ -31,13 +32,13 @@ def test_summary_json_counts_match_the_built_model() -> None:
 
     out = _summary("--preset", "tiny", "--set", "model.image_trainable_blocks=1")
     model = build_model(resolve_config(preset="tiny", overrides={"model.image_trainable_blocks": 1}).model)
-    for key, module in (
-        ("image_encoder", model.image_tower),
-        ("image_aggregator", model.image_aggregator),
-        ("point_encoder", model.point_tower),
-        ("point_aggregator", model.point_aggregator),
+    for key, module, without in (
+        ("image_encoder", model.image_tower, model.image_tower.head),  # the tower less its aggregation head
+        ("image_aggregator", model.image_tower.head, None),
+        ("point_encoder", model.point_tower, model.point_tower.head),
+        ("point_aggregator", model.point_tower.head, None),
     ):
-        assert (out["modules"][key]["trainable"], out["modules"][key]["total"]) == _count(module), key
+        assert (out["modules"][key]["trainable"], out["modules"][key]["total"]) == _count(module, without=without), key
     assert out["modules"]["image_encoder"]["trainable"] < out["modules"]["image_encoder"]["total"]
     assert out["total"]["trainable"] == sum(_count(model)[:1])
     assert out["preset"] == "tiny" and out["tokens"] == {"image": 128, "point": 64} and out["descriptor_dim"] == 64

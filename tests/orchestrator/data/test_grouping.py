@@ -1,13 +1,11 @@
-"""Grouping in numpy/open3d: the same contract as the model's torch `group_points`."""
+"""Grouping in numpy/open3d (the project's one grouping; the model takes grouped input)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
-from models.point_tower import group_points as torch_group_points
-from orchestrator.data.grouping import farthest_point_indices, group_indices, group_points
+from orchestrator.data.grouping import farthest_point_indices, group_batch, group_indices, group_points
 
 
 def _cloud(n: int, seed: int = 0) -> np.ndarray:
@@ -20,7 +18,7 @@ def _cloud(n: int, seed: int = 0) -> np.ndarray:
 
 
 def _reference_fps(points: np.ndarray, num: int) -> list[int]:
-    """Plain farthest point sampling from index 0 (float64), as the model's torch version defines it."""
+    """Plain farthest point sampling from index 0 (float64): the greedy definition."""
     p = points.astype(np.float64)
     selected = [0]
     dist = np.full(len(p), np.inf)
@@ -70,18 +68,11 @@ def test_sizes_are_checked() -> None:
         group_indices(pts, num_groups=2, group_size=11)
 
 
-def test_matches_the_models_torch_group_points() -> None:
-    pts = _cloud(1024, seed=3)
-    neigh_np, centres_np = group_points(pts, num_groups=64, group_size=16)
-    neigh_t, centres_t = torch_group_points(torch.from_numpy(pts)[None], num_groups=64, group_size=16)
-    assert tuple(neigh_t.shape[1:]) == neigh_np.shape and tuple(centres_t.shape[1:]) == centres_np.shape
-    # Same centres as a set (open3d returns them in index order, the torch FPS in selection order).
-    key_np = {tuple(c) for c in np.round(centres_np, 4)}
-    key_t = {tuple(c) for c in np.round(centres_t[0].numpy(), 4)}
-    assert key_np == key_t
-    # Every torch group contains its centre, and the groups of equal centres hold the same points.
-    assert (neigh_t[0].norm(dim=-1).min(dim=1).values < 1e-6).all()
-    by_centre = {tuple(c): n for c, n in zip(np.round(centres_t[0].numpy(), 4), neigh_t[0].numpy(), strict=True)}
-    for c, n in zip(np.round(centres_np, 4), neigh_np, strict=True):
-        other = by_centre[tuple(c)]
-        assert sorted(map(tuple, np.round(n, 4))) == sorted(map(tuple, np.round(other, 4)))
+def test_group_batch_is_the_per_cloud_grouping() -> None:
+    clouds = np.stack([_cloud(512, seed=s) for s in (3, 4, 5)])
+    neigh, centres = group_batch(clouds, num_groups=32, group_size=8)
+    assert neigh.shape == (3, 32, 8, 3) and centres.shape == (3, 32, 3)
+    for i, cloud in enumerate(clouds):
+        n1, c1 = group_points(cloud, num_groups=32, group_size=8)
+        np.testing.assert_array_equal(neigh[i], n1)
+        np.testing.assert_array_equal(centres[i], c1)

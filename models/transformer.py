@@ -1,0 +1,123 @@
+"""Transformer pieces both towers share: timm blocks on SDPA, the last block's attention scores, init.
+
+Scores are what saliency-guided aggregation weighs tokens by (METHOD.md section 3):
+- "attention": the last block's own softmax attention, with gradient. With a class token the
+  CLS row (how much CLS attends to each token); without one the column mean (the attention
+  each token receives, averaged over queries).
+- "code_proxy" [code]: not the forward pass's attention but a proxy recomputed after the final
+  norm from the L2-normalised output tokens, see `code_proxy_scores`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from timm.layers import trunc_normal_
+from timm.models.vision_transformer import Block
+from torch import Tensor, nn
+
+ScoreMode = Literal["none", "attention", "code_proxy"]
+
+# [code] the proxy's fresh q/k LayerNorms use torch's default eps (weight 1, bias 0).
+CODE_PROXY_NORM_EPS = 1e-5
+
+
+@dataclass
+class TowerFeatures:
+    tokens: Tensor  # (B, T, D) final-norm tokens; the class token first when has_cls
+    scores: Tensor | None  # (B, heads, T) last-block attention per token (None unless asked for)
+    has_cls: bool
+    grid: tuple[int, int] | None  # (h, w) token grid of an image tower
+
+
+def make_block(*, dim: int, heads: int, mlp_ratio: float, qkv_bias: bool, norm_eps: float) -> Block:
+    block = Block(
+        dim=dim,
+        num_heads=heads,
+        mlp_ratio=mlp_ratio,
+        qkv_bias=qkv_bias,
+        norm_layer=partial(nn.LayerNorm, eps=norm_eps),
+    )
+    # timm picks fused attention from an environment variable; we want SDPA regardless.
+    block.attn.fused_attn = True
+    return block
+
+
+def block_with_attention(block: Block, x: Tensor, *, has_cls: bool, detach: bool) -> tuple[Tensor, Tensor]:
+    """One timm `Block` with explicit softmax(QK^T / sqrt(d)) attention, also returning per-token scores.
+
+    Scores (B, heads, N): with a class token, the CLS row (how much CLS attends to each token);
+    without one, the column mean (the attention each token receives, averaged over queries).
+    """
+    attn_mod = block.attn
+    h = block.norm1(x)
+    b, n, c = h.shape
+    qkv = attn_mod.qkv(h).reshape(b, n, 3, attn_mod.num_heads, attn_mod.head_dim).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv.unbind(0)  # (B, heads, N, d)
+    q, k = attn_mod.q_norm(q), attn_mod.k_norm(k)
+    attn = torch.softmax((q * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)  # (B, heads, N, N)
+    src = attn.detach() if detach else attn
+    scores = src[:, :, 0, :] if has_cls else src.mean(dim=2)
+    out = attn_mod.attn_drop(attn) @ v  # (B, heads, N, d)
+    out = out.transpose(1, 2).reshape(b, n, attn_mod.attn_dim)
+    out = attn_mod.proj_drop(attn_mod.proj(attn_mod.norm(out)))
+    x = x + block.drop_path1(block.ls1(out))
+    x = x + block.drop_path2(block.ls2(block.mlp(block.norm2(x))))
+    return x, scores
+
+
+def run_blocks(
+    blocks: Sequence[Block], x: Tensor, *, pos: Tensor | None, scores: ScoreMode, has_cls: bool
+) -> tuple[Tensor, Tensor | None]:
+    """Run the blocks (adding `pos` before each one when given); with scores="attention" the last
+    one also yields its attention scores. "code_proxy" scores come after the final norm instead."""
+    out_scores = None
+    last = len(blocks) - 1
+    for i, block in enumerate(blocks):
+        if pos is not None:
+            x = x + pos
+        if i == last and scores == "attention":
+            x, out_scores = block_with_attention(block, x, has_cls=has_cls, detach=False)
+        else:
+            x = block(x)
+    return x, out_scores
+
+
+@torch.no_grad()
+def code_proxy_scores(block: Block, tokens: Tensor, *, has_cls: bool) -> Tensor:
+    """The released code's saliency proxy (METHOD.md section 3), per head: (B, T, D) -> (B, heads, T).
+
+    From the final-norm output tokens (points: no positions added): L2-normalise each token,
+    apply the last block's own qkv linear, LayerNorm q and k over the head dimension with fresh
+    unit weights (eps 1e-5; the real ViT-S attention has no q/k norm), softmax(q k^T / sqrt(d))
+    and take the CLS row (without a class token: the column mean, as for "attention").
+    Summed over heads, each sample's scores add up to the number of heads. No gradient [code].
+    """
+    attn_mod = block.attn
+    b, n, _ = tokens.shape
+    h = F.normalize(tokens, dim=-1)
+    qkv = attn_mod.qkv(h).reshape(b, n, 3, attn_mod.num_heads, attn_mod.head_dim).permute(2, 0, 3, 1, 4)
+    q, k, _ = qkv.unbind(0)  # (B, heads, N, d)
+    q = F.layer_norm(q, (attn_mod.head_dim,), eps=CODE_PROXY_NORM_EPS)
+    k = F.layer_norm(k, (attn_mod.head_dim,), eps=CODE_PROXY_NORM_EPS)
+    if has_cls:
+        # Only the CLS row is needed: (B, heads, 1, d) x (B, heads, d, N), no N x N matrix.
+        return torch.softmax((q[:, :, :1] * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)[:, :, 0]
+    return torch.softmax((q * attn_mod.scale) @ k.transpose(-2, -1), dim=-1).mean(dim=2)
+
+
+def init_transformer_weights(module: nn.Module) -> None:
+    # timm's ViT init: truncated normal linears with zero bias, unit LayerNorms.
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            trunc_normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)

@@ -1,0 +1,65 @@
+"""Shared transformer helpers: the [code] saliency proxy on hand-built tensors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from models.transformer import code_proxy_scores, make_block
+
+
+def _identity_qk_block(dim: int, heads: int) -> torch.nn.Module:
+    """A block whose qkv linear copies its input into q and k (v = 0): q_h = k_h = the token's h-th slice."""
+    block = make_block(dim=dim, heads=heads, mlp_ratio=1.0, qkv_bias=True, norm_eps=1e-6)
+    with torch.no_grad():
+        block.attn.qkv.weight.zero_()
+        block.attn.qkv.bias.zero_()
+        block.attn.qkv.weight[:dim] = torch.eye(dim)
+        block.attn.qkv.weight[dim : 2 * dim] = torch.eye(dim)
+    return block
+
+
+def _by_hand(tokens: np.ndarray, heads: int) -> np.ndarray:
+    """METHOD.md section 3, step by step in float64: L2 -> q, k -> LayerNorm(eps 1e-5) -> softmax CLS row."""
+    n, dim = tokens.shape
+    d = dim // heads
+    h = tokens / np.linalg.norm(tokens, axis=1, keepdims=True)
+    out = np.zeros((heads, n))
+    for head in range(heads):
+        q = h[:, head * d : (head + 1) * d]
+        q = (q - q.mean(1, keepdims=True)) / np.sqrt(q.var(1, keepdims=True) + 1e-5)
+        k = q  # identity qkv: k equals q
+        logits = q[0] @ k.T / math.sqrt(d)
+        out[head] = np.exp(logits) / np.exp(logits).sum()
+    return out
+
+
+def test_code_proxy_matches_the_released_recipe_by_hand() -> None:
+    tokens = np.array(
+        [[1.0, 0.0, 2.0, 1.0], [0.0, 3.0, 1.0, 1.0], [2.0, 1.0, 0.0, 4.0], [-1.0, 2.0, 3.0, 0.5]]
+    )  # (N=4, D=4), the first row is the CLS token
+    block = _identity_qk_block(4, 2)
+    x = torch.tensor(tokens, dtype=torch.float32, requires_grad=True)[None]
+    got = code_proxy_scores(block, x, has_cls=True)  # (1, heads, N)
+    np.testing.assert_allclose(got[0].numpy(), _by_hand(tokens, 2), rtol=1e-5, atol=1e-6)
+    # Each head's CLS row is a softmax: summed over heads, a sample's scores add up to the heads.
+    assert torch.allclose(got.sum(dim=(1, 2)), torch.tensor([2.0]))
+    assert not got.requires_grad  # computed without gradient [code]
+    # L2 first: scaling a token does not change the proxy.
+    scaled = x.detach().clone()
+    scaled[0, 2] *= 7.0
+    assert torch.allclose(code_proxy_scores(block, scaled, has_cls=True), got, atol=1e-6)
+
+
+def test_code_proxy_without_a_class_token_is_the_column_mean() -> None:
+    torch.manual_seed(0)
+    block = make_block(dim=8, heads=2, mlp_ratio=1.0, qkv_bias=False, norm_eps=1e-5)
+    x = torch.randn(3, 5, 8)
+    got = code_proxy_scores(block, x, has_cls=False)
+    q, k, _ = block.attn.qkv(torch.nn.functional.normalize(x, dim=-1)).reshape(3, 5, 3, 2, 4).permute(2, 0, 3, 1, 4)
+    q, k = (torch.nn.functional.layer_norm(t, (4,), eps=1e-5) for t in (q, k))
+    full = torch.softmax(q @ k.transpose(-2, -1) / 2.0, dim=-1)  # (B, heads, N, N), 1/sqrt(4)
+    assert torch.allclose(got, full.mean(dim=2), atol=1e-6)
+    assert torch.allclose(got.sum(-1), torch.ones(3, 2), atol=1e-6)
