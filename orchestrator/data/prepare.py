@@ -234,11 +234,30 @@ def _finish(
     }
     (staging.tmp / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
     staging.commit()
+    for line in skipped_lines(skipped):
+        log.warning("skipped %s", line)
     summary = {
         s.name: {"split": s.split, "frames": len(s.rows), "queries": sum(r["role"] == "query" for r in s.rows)}
         for s in kept
     }
     return PrepareReport(out=staging.out, sequences=summary, skipped=skipped)
+
+
+SKIPPED_SHOWN = 10  # the console names this many skipped frames; dataset.yaml lists them all
+
+
+def skipped_lines(skipped: Sequence[Mapping[str, Any]], *, limit: int = SKIPPED_SHOWN) -> list[str]:
+    """`SEQUENCE frame N: reason` for the first `limit` skips (a whole sequence: `SEQUENCE: reason`),
+    then one line counting the rest."""
+    lines = []
+    for item in skipped[:limit]:
+        where = str(item.get("sequence", "?"))
+        if item.get("frame") is not None:
+            where += f" frame {item['frame']}"
+        lines.append(f"{where}: {item.get('reason', 'no reason recorded')}")
+    if len(skipped) > limit:
+        lines.append(f"... and {len(skipped) - limit} more (all in dataset.yaml `skipped`)")
+    return lines
 
 
 @dataclass

@@ -25,6 +25,15 @@ from orchestrator.errors import DataError  # noqa: E402
 log = logging.getLogger(__name__)
 
 
+def positives(*, pos: np.ndarray, is_query: np.ndarray, shown: int, radius: float) -> np.ndarray:
+    """Mask of the database frames within `radius` (planar) of frame `shown`, never `shown` itself:
+    a database frame shown here is not its own positive (the protocol matches queries against the
+    database, and a frame is at distance 0 from itself)."""
+    mask = (~is_query) & (np.linalg.norm(pos - pos[shown], axis=1) <= radius)
+    mask[shown] = False
+    return mask
+
+
 def render_preview(
     *, root: Path, out: Path, sequence: str | None = None, frame: int | None = None, radius: float = 20.0,
     dpi: int = 80,
@@ -56,7 +65,7 @@ def render_preview(
     pos = np.array([[r.east, r.north] for r in records])
     is_query = np.array([r.role == "query" for r in records])
     here = np.array([rec.east, rec.north])
-    positive = (~is_query) & (np.linalg.norm(pos - here, axis=1) <= radius)
+    positive = positives(pos=pos, is_query=is_query, shown=records.index(rec), radius=radius)
 
     fig = plt.figure(figsize=(12, 8.5), dpi=dpi)
     grid = fig.add_gridspec(2, 2, height_ratios=[1.0, 1.3])
