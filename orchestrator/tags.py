@@ -34,6 +34,11 @@ HOST = "i2ploc.host"
 DEVICE = "i2ploc.device"
 STORAGE = "i2ploc.storage"  # the queue storage kind of a launch: journal / rdb
 WORKERS = "i2ploc.workers"
+# Numerics provenance: seeds of one report row that differ in these are marked (results differ).
+TORCH_THREADS = "i2ploc.torch_threads"
+PRECISION = "i2ploc.precision"
+PRETRAINED = "i2ploc.pretrained"  # "none" when a preset that expects pretrained weights ran without
+MAX_F1_DEFINITION = "i2ploc.max_f1_definition"  # "paper" | "retrieval": which max F1 the run's numbers are
 GIT_COMMIT = "git.commit"
 GIT_DIRTY = "git.dirty"
 VERSION_PREFIX = "version."  # version.<package>
