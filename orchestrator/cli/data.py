@@ -2,19 +2,32 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
 
+from orchestrator.cli.common import QuietOpt, group, quiet_logging
 from orchestrator.log import stdout_console
 
 if TYPE_CHECKING:  # synth imports open3d: only load it when a data command runs
     from orchestrator.data.prepare import PrepareReport
     from orchestrator.data.synth import SynthSummary
 
-app = typer.Typer(help="Generate, prepare, check and inspect datasets.", no_args_is_help=True)
+app = group(help="Generate, prepare, check and inspect datasets.")
+
+
+class Panorama(StrEnum):
+    rendered = "rendered"
+    stitch = "stitch"
+
+
+class RenderPreset(StrEnum):
+    tiny = "tiny"
+    small = "small"
+    paper = "paper"
 
 
 def synth_table(summary: SynthSummary) -> Table:
@@ -33,27 +46,30 @@ def synth_table(summary: SynthSummary) -> Table:
 @app.command("synth")
 def synth(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder: raw/ (KITTI-360 layout) + the prepared dataset.")],
-    preset: Annotated[str, typer.Option("--preset", "-p", help="Render sizes: tiny, small or paper.")] = "tiny",
+    preset: Annotated[RenderPreset, typer.Option("--preset", "-p", help="Render sizes.")] = RenderPreset.tiny,
     sequences: Annotated[int, typer.Option("--sequences", "-n", min=1, help="Sequences (worlds); the last two are val and test.")] = 5,
     seed: Annotated[int, typer.Option("--seed", help="World seed: the same seed gives the same bytes.")] = 0,
     frames: Annotated[int | None, typer.Option("--frames", min=4, help="Frames per sequence (default: by preset).")] = None,
-    panorama: Annotated[str, typer.Option("--panorama", help="Images of the prepared dataset: rendered (direct) or stitch (from the fisheyes).")] = "rendered",
+    panorama: Annotated[Panorama, typer.Option("--panorama", help="Images of the prepared dataset: rendered (direct) or stitch (from the fisheyes).")] = Panorama.rendered,
     raw_only: Annotated[bool, typer.Option("--raw-only", help="Write only raw/; do not prepare.")] = False,
     workers: Annotated[int, typer.Option("--workers", "-w", min=0, help="Processes (0: one per core).")] = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing raw/ and prepared dataset.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Generate procedural street worlds ray-cast into KITTI-360's layout, then prepare them."""
     from orchestrator.data.synth import synthesize
+    from orchestrator.preflight import check_writable
 
-    summary = synthesize(out=out, preset=preset, sequences=sequences, seed=seed, frames=frames,
-                         prepare=not raw_only, panorama=panorama, overwrite=overwrite, workers=workers)
+    quiet_logging(quiet)
+    check_writable(out, what=f"--out {out}")
+    summary = synthesize(out=out, preset=preset.value, sequences=sequences, seed=seed, frames=frames,
+                         prepare=not raw_only, panorama=panorama.value, overwrite=overwrite, workers=workers)
     stdout_console.print(synth_table(summary))
 
 
 # --------------------------------------------------------------------------- prepare / check / inspect
 
-prepare_app = typer.Typer(help="Convert a raw KITTI-360 or KITTI odometry tree into the prepared format.",
-                          no_args_is_help=True)
+prepare_app = group(help="Convert a raw KITTI-360 or KITTI odometry tree into the prepared format.")
 app.add_typer(prepare_app, name="prepare")
 
 RootOpt = Annotated[Path, typer.Option("--root", "-r", help="The raw dataset's root folder.")]
@@ -106,10 +122,15 @@ def prepare_kitti360_cmd(
                                                                        "2 x height for panoramas).")] = None,
     overwrite: OverwriteOpt = False,
     workers: WorkersOpt = None,
+    quiet: QuietOpt = False,
 ) -> None:
     """KITTI-360 (or `data synth`'s raw/ tree): panoramas, 40 x 40 m submaps, query/database every 3 m."""
     from orchestrator.data.prepare import prepare_kitti360
     from orchestrator.errors import UserError
+    from orchestrator.preflight import check_writable
+
+    quiet_logging(quiet)
+    check_writable(out, what=f"--out {out}")
 
     if perspective and rendered:
         raise UserError("--perspective and --rendered exclude each other")
@@ -131,9 +152,14 @@ def prepare_kitti_cmd(
     split: SplitOpt = None,
     overwrite: OverwriteOpt = False,
     workers: WorkersOpt = None,
+    quiet: QuietOpt = False,
 ) -> None:
     """KITTI odometry: image_2 queries, raw Velodyne scans as the database, Tr from calib.txt."""
     from orchestrator.data.prepare import prepare_kitti
+    from orchestrator.preflight import check_writable
+
+    quiet_logging(quiet)
+    check_writable(out, what=f"--out {out}")
 
     report = prepare_kitti(root=root, out=out, splits=_parse_splits(split), overwrite=overwrite, workers=workers)
     stdout_console.print(prepare_table(report))
@@ -165,6 +191,12 @@ def inspect(
     """A picture of one frame: its image, its submap from above (colour = height), the trajectory with
     query/database marks and its positives."""
     from orchestrator.data.preview import render_preview
+    from orchestrator.errors import UserError
+    from orchestrator.preflight import check_output_file
 
-    path = render_preview(root=directory, out=out, sequence=sequence, frame=frame)
+    check_output_file(out, what="--out")
+    try:
+        path = render_preview(root=directory, out=out, sequence=sequence, frame=frame)
+    except OSError as err:  # the folder checked above went away, the disk is full, ...
+        raise UserError(f"--out {out}: cannot write ({err.strerror or type(err).__name__})") from None
     stdout_console.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)

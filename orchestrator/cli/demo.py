@@ -8,13 +8,11 @@ from typing import Annotated
 
 import typer
 
-from orchestrator import queue as q
-from orchestrator import report as rp
-from orchestrator import tracking
 from orchestrator.cli import report as report_cli
 from orchestrator.cli import study as study_cli
+from orchestrator.cli.common import DevicesOpt, QuietOpt, quiet_logging
 from orchestrator.log import stdout_console
-from orchestrator.study import load_study
+from orchestrator.uri import absolute, tracking_uri
 
 log = logging.getLogger(__name__)
 
@@ -29,9 +27,15 @@ SYNTH_SEED = 0
 
 def demo(
     workers: Annotated[int | None, typer.Option("--workers", "-w", min=1, help="Worker processes.")] = None,
-    devices: Annotated[str | None, typer.Option("--devices", "-d", help="'cpu' or GPU indices.")] = None,
+    devices: DevicesOpt = None,
+    quiet: QuietOpt = False,
 ) -> None:
     """Generate the synthetic data if absent, run the demo study, print its report and the MLflow UI command."""
+    from orchestrator import report as rp
+    from orchestrator import workers as q
+    from orchestrator.study import load_study
+
+    quiet_logging(quiet)
     study = load_study(DEMO_STUDY)
     data = Path(study.runs[0].config.data.path)
     if not (data / "dataset.yaml").is_file():
@@ -45,18 +49,15 @@ def demo(
         # (data loading runs in the training process: data.workers is 0 in the demo).
         workers = max(1, min(2, q.cpu_threads(1)))
     try:
-        study_cli.launch(DEMO_STUDY, workers=workers, devices=devices, storage=None, quiet=False, launch="run")
+        study_cli.launch(DEMO_STUDY, workers=workers, devices=devices, storage=None, quiet=quiet, launch="run")
     finally:
         table = rp.build_report(study)
         if any(r.seeds for r in table.rows):
             report_cli.print_report(table)
-        stdout_console.print("Open the runs in MLflow:\n  " + mlflow_command(tracking.tracking_uri()),
+        stdout_console.print("Open the runs in MLflow:\n  " + mlflow_command(tracking_uri()),
                              highlight=False, soft_wrap=True)  # one line, to copy as it is
 
 
 def mlflow_command(uri: str) -> str:
     """The `mlflow server` command for this store; a relative SQLite path made absolute so it works anywhere."""
-    prefix = "sqlite:///"
-    if uri.startswith(prefix) and not Path(uri[len(prefix):]).is_absolute():
-        uri = prefix + str(Path(uri[len(prefix):]).resolve())
-    return f"mlflow server --backend-store-uri {uri} --host 127.0.0.1 --port 5000"
+    return f"mlflow server --backend-store-uri {absolute(uri)} --host 127.0.0.1 --port 5000"

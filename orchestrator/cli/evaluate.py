@@ -2,26 +2,43 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from orchestrator.cli.common import DataOpt, QuietOpt, Split, print_error, quiet_logging
 from orchestrator.cli.train import metrics_table
+from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
+
+log = logging.getLogger(__name__)
 
 RunIdOpt = Annotated[str | None, typer.Option("--run-id", help="MLflow id of the training run to evaluate.")]
 CheckpointOpt = Annotated[Path | None, typer.Option("--checkpoint", help="A best.pt / last.pt checkpoint file.")]
-DataOpt = Annotated[str | None, typer.Option("--data", "-d", help="Prepared dataset (default: the run's data.path).")]
-SplitOpt = Annotated[str, typer.Option("--split", help="val or test.")]
+SplitOpt = Annotated[Split, typer.Option("--split", help="The split to evaluate.")]
 
 
 def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: DataOpt = None,
-             split: SplitOpt = "test") -> None:
+             split: SplitOpt = Split.test, quiet: QuietOpt = False) -> None:
     """Evaluate a checkpoint (Recall@N both directions, max F1, AP) and log an evaluation run."""
+    from orchestrator import preflight
     from orchestrator.runner import evaluate_checkpoint
 
-    out = evaluate_checkpoint(checkpoint=checkpoint, train_run_id=run_id, data=data, split=split)
-    stdout_console.print(metrics_table(out.metrics, title=f"{split} of {out.checkpoint}"))
+    quiet_logging(quiet)
+    if checkpoint is not None and run_id is None:
+        preflight.check_checkpoint(checkpoint)
+    if data is not None:
+        preflight.check_data(data)
+    try:
+        out = evaluate_checkpoint(checkpoint=checkpoint, train_run_id=run_id, data=data, split=split.value)
+    except UserError:
+        raise
+    except Exception as err:  # a failed evaluation (not the input: that was checked above): exit 1, one line
+        log.debug("evaluation failed", exc_info=True)  # the traceback with -v
+        print_error(f"evaluation of {checkpoint or run_id} failed: {type(err).__name__}: {' '.join(str(err).split())}")
+        raise typer.Exit(code=1) from None
+    stdout_console.print(metrics_table(out.metrics, title=f"{split.value} of {out.checkpoint}"))
     linked = f" (of training run {out.train_run_id})" if out.train_run_id else ""
     stdout_console.print(f"evaluation run {out.run_id}{linked}")

@@ -8,14 +8,11 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from models.i2ploc import build_model, model_summary
-from models.image_tower import CheckpointError
-from orchestrator.cli.common import PresetOpt, SetOpt
-from orchestrator.config import parse_set_options, resolve_config
+from orchestrator.cli.common import PresetOpt, SetOpt, group
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
 
-app = typer.Typer(help="Inspect the model family (parameters, tokens, descriptor sizes).", no_args_is_help=True)
+app = group(help="Inspect the model family (parameters, tokens, descriptor sizes).")
 
 _MODULE_LABELS = {
     "image_encoder": "image ViT",
@@ -65,6 +62,10 @@ def summary(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout instead of a table.")] = False,
 ) -> None:
     """Parameter counts (trainable / total) per module, tokens per tower and descriptor size."""
+    from models.i2ploc import build_model, model_summary
+    from models.image_tower import CheckpointError
+    from orchestrator.config import parse_set_options, resolve_config
+
     cfg = resolve_config(preset=preset, overrides=parse_set_options(set_ or []))
     try:
         model = build_model(cfg.model)

@@ -2,63 +2,100 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
+import re
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 
-from orchestrator import report as rp
+from orchestrator.cli.common import QuietOpt, quiet_logging
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
-from orchestrator.study import DEFAULT_METRICS, load_study
+
+if TYPE_CHECKING:
+    from orchestrator import report as rp
+
+
+class ReportFormat(StrEnum):  # orchestrator.report.FORMATS (a test keeps the two equal)
+    rich = "rich"
+    md = "md"
+    latex = "latex"
+    csv = "csv"
+
+
+# The metric names a report column takes: recall@N (or MLflow's spelling recall_at_N), max_f1, ap,
+# optionally for the 3D->2D direction.
+_METRIC = re.compile(r"(3d2d/)?(recall(@|_at_)[1-9][0-9]*|max_f1|ap)")
+
+
+def metric_column(metric: str) -> str:
+    """`--metric` as the report names it ("val/recall_at_5" -> "val/recall@5"); UserError when unknown."""
+    split, sep, name = metric.partition("/")
+    if not sep:
+        split, name = "test", metric
+    if split not in ("val", "test") or not _METRIC.fullmatch(name):
+        raise UserError(f"--metric {metric!r}: expected SPLIT/NAME with SPLIT val or test and NAME recall@N, "
+                        "max_f1 or ap (3d2d/... for the reverse direction), e.g. test/recall@1")
+    return f"{split}/{name.replace('_at_', '@')}"
 
 
 def report(
     name: Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")],
     metric: Annotated[list[str] | None, typer.Option(
         "--metric", "-m", help="Metric column (repeatable), e.g. test/recall@1 or val/max_f1 "
-                               f"(default: {', '.join(DEFAULT_METRICS)}).")] = None,
-    fmt: Annotated[str, typer.Option("--format", "-f", help="rich | md | latex | csv")] = "rich",
+                               "(default: test/recall@1, @5, @20 and test/max_f1).")] = None,
+    fmt: Annotated[ReportFormat, typer.Option("--format", "-f", help="Output format.")] = ReportFormat.rich,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Write to this file instead of the terminal.")] = None,
+    quiet: QuietOpt = False,
 ) -> None:
     """The ablation table of a study: mean ± std over seeds, 95% intervals, Δ and paired tests vs the baseline."""
-    if fmt not in rp.FORMATS:
-        raise UserError(f"--format {fmt!r}: choose one of {', '.join(rp.FORMATS)}")
-    for m in metric or []:
-        split, name_ = rp.metric_name(m)
-        if split not in ("val", "test") or not name_:
-            raise UserError(f"--metric {m!r}: expected SPLIT/NAME with SPLIT val or test, e.g. test/recall@1")
+    from orchestrator import report as rp
+    from orchestrator.study import DEFAULT_METRICS, load_study
+
+    quiet_logging(quiet)
+    metrics = tuple(metric_column(m) for m in metric or ()) or DEFAULT_METRICS
+    if out is not None:
+        if fmt is ReportFormat.rich:
+            raise UserError("--out needs --format md, latex or csv (rich is for the terminal)")
+        from orchestrator.preflight import check_output_file
+
+        check_output_file(out, what="--out")
     study = load_study(name)
-    table = rp.build_report(study, metrics=tuple(metric or DEFAULT_METRICS))
+    table = rp.build_report(study, metrics=metrics)
     if not any(r.seeds for r in table.rows):
-        from orchestrator.study import finished_hashes
+        from orchestrator.launch import finished_hashes
 
         other = finished_hashes(study) - {r.config_hash for r in study.runs} - {""}
         hint = (f"; {len(other)} finished runs of experiment {study.name!r} have other config hashes (the study "
                 "file or the config schema changed since)" if other else "")
         raise UserError(f"study {study.name!r} has no finished runs for its current configs{hint} "
                         f"(run `i2ploc study run {name}`)")
-    if fmt == "rich":
-        if out is not None:
-            raise UserError("--out needs --format md, latex or csv (rich is for the terminal)")
+    if fmt is ReportFormat.rich:
         print_report(table)
         return
-    text = rp.render(table, fmt=fmt)  # type: ignore[arg-type]
+    text = rp.render(table, fmt=fmt.value)  # type: ignore[arg-type]
     if out is None:
         stdout_console.out(text, end="", highlight=False)
         return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, out)
+    write_text(out, text)
     stdout_console.print(f"wrote {out}")
 
 
+def write_text(path: Path, text: str) -> None:
+    """Replace `path` with `text` at once (nothing half-written); UserError when it cannot be written."""
+    from orchestrator.util import atomic_write
+
+    try:
+        atomic_write(path, text)
+    except OSError as err:
+        raise UserError(f"--out {path}: cannot write ({err.strerror or type(err).__name__})") from None
+
+
 def print_report(table: rp.Report) -> None:
+    from orchestrator import report as rp
+
     # Piped or redirected (e.g. `make demo | tee`), rich would squeeze the table into 80 columns.
     console = stdout_console if stdout_console.is_terminal else Console(width=220)
     console.print(rp.render(table, fmt="rich"))

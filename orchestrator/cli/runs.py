@@ -10,25 +10,49 @@ import fnmatch
 import math
 import re
 from collections.abc import Sequence
-from typing import Annotated
+from enum import StrEnum
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
 
-from orchestrator import tracking
+from orchestrator import tags
+from orchestrator.cli.common import group
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
-from orchestrator.queue import TAG_HASH, TAG_ROW, TAG_SEED
+
+if TYPE_CHECKING:
+    from orchestrator import tracking
 
 # Tags the study runner puts on each child run (row x seed).
-ROW_TAG, SEED_TAG, HASH_TAG = TAG_ROW, TAG_SEED, TAG_HASH
+ROW_TAG, SEED_TAG, HASH_TAG = tags.ROW, tags.SEED, tags.CONFIG_HASH
+
+
+class Kind(StrEnum):
+    """Which runs `runs compare` shows (the i2ploc.kind tag)."""
+
+    train = "train"  # the study's training runs (and runs older than the kind tag)
+    eval = "eval"
+    trial = "trial"  # tuning trials
+    all = "all"
+
+
+_KIND_TAGS = {Kind.train: tags.TRAIN_KIND, Kind.eval: tags.EVAL_KIND, Kind.trial: tags.TRIAL_KIND}
 # Final metrics shown by default: the reported direction (2D->3D) on test, and the selected
 # checkpoint's validation values; the per-step curves and the 3D->2D direction only on request.
 DEFAULT_METRICS = ("test/recall@*", "test/max_f1", "test/ap", "best/val/recall@*", "best/val/max_f1")
 # Metrics where larger is better (the best run is shown bold); anything else is shown plain.
 HIGHER_IS_BETTER = ("*recall*", "*max_f1", "*/ap")
 
-app = typer.Typer(help="Inspect the runs of a study in the terminal.", no_args_is_help=True)
+app = group(help="Inspect the runs of a study in the terminal.")
+
+
+def of_kinds(runs: Sequence[tracking.RunSummary], kinds: Sequence[Kind]) -> list[tracking.RunSummary]:
+    """The runs of the chosen kinds; a run without a kind tag counts as a training run."""
+    if Kind.all in kinds:
+        return list(runs)
+    wanted = {_KIND_TAGS[k] for k in kinds}
+    return [r for r in runs if r.tags.get(tags.KIND, tags.TRAIN_KIND) in wanted]
 
 
 def select_runs(
@@ -134,12 +158,21 @@ def compare(
         list[str] | None,
         typer.Option("--metric", "-m", help="Metric key or glob to show (repeatable); default test/recall@*, test/max_f1, test/ap, best/val/recall@*, best/val/max_f1."),
     ] = None,
+    kind: Annotated[list[Kind] | None, typer.Option(
+        "--kind", "-k", help="Kinds of runs to show (repeatable; default: train, the study's training runs).")] = None,
 ) -> None:
     """Params that differ between the chosen runs and their final metrics (recall in %)."""
+    from orchestrator import tracking
+
     runs = tracking.find_runs(experiment=name)
     if not runs:
         raise UserError(f"no experiment {name!r} with runs in the tracking store {tracking.tracking_uri()}")
-    chosen = select_runs(runs, rows=_split_rows(rows), study=name)
+    kinds = kind or [Kind.train]
+    shown = of_kinds(runs, kinds)
+    if not shown:
+        raise UserError(f"study {name!r} has no runs of kind {', '.join(k.value for k in kinds)} "
+                        "(--kind all shows every run)")
+    chosen = select_runs(shown, rows=_split_rows(rows), study=name)
     table = compare_table(chosen, metrics=metric or DEFAULT_METRICS,
                           title=f"{name}: {len(chosen)} runs (params that differ; final metrics, best bold)")
     stdout_console.print(table)

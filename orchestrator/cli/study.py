@@ -2,28 +2,38 @@
 
 from __future__ import annotations
 
-import sys
 import time
-from typing import Annotated
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Group
 from rich.live import Live
+from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
-from orchestrator import study as st
-from orchestrator.cli.common import QuietOpt
+from orchestrator.cli.common import (
+    DevicesOpt,
+    QuietOpt,
+    group,
+    on_interrupt,
+    print_error,
+    quiet_logging,
+    same_command,
+)
+from orchestrator.errors import UserError
 from orchestrator.log import console, stdout_console
 
-app = typer.Typer(help="Ablation studies: list, show, plan, run and join (work) from study files.",
-                  no_args_is_help=True)
+if TYPE_CHECKING:
+    from orchestrator import launch as ln
+    from orchestrator import study as st
+
+app = group(help="Ablation studies: list, show, plan, run and join (work) from study files.")
 
 NameArg = Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")]
 WorkersOpt = Annotated[int | None, typer.Option("--workers", "-w", min=1,
                                                 help="Worker processes (default: one per device).")]
-DevicesOpt = Annotated[str | None, typer.Option("--devices", "-d",
-                                                help="'cpu' or GPU indices like 0,1 (default: every GPU, else cpu).")]
 StorageOpt = Annotated[str | None, typer.Option(
     "--storage", help="Queue storage: postgresql://user@host/db to share across machines (default: a journal "
                       "file under mlruns/queue/).")]
@@ -31,21 +41,38 @@ StorageOpt = Annotated[str | None, typer.Option(
 
 @app.command("list")
 def list_cmd() -> None:
-    """The study files found (./studies, then the shipped ones)."""
+    """The study files found (./studies, then the shipped ones); a broken one is listed with its error."""
+    from orchestrator import study as st
+
     table = Table(title="studies")
     for col in ("name", "rows", "seeds", "runs", "description"):
         table.add_column(col, justify="right" if col in ("rows", "seeds", "runs") else "left")
     for path in st.list_studies():
-        s = st.load_study(path)
+        try:
+            s = load_checked(path)
+        except UserError as err:  # one bad file must not hide the others
+            table.add_row(path.stem, "-", "-", "-", f"[red]error:[/] {escape(str(err))}")
+            continue
         table.add_row(s.name, str(len(s.rows)), str(len(s.spec.seeds)), str(len(s.unique_runs())),
-                      s.spec.description)
+                      escape(s.spec.description))
     stdout_console.print(table)
+
+
+def load_checked(name: str | Path) -> st.Study:
+    """The study, its file checked first: UTF-8 YAML with no key given twice (names the line)."""
+    from orchestrator import preflight
+    from orchestrator import study as st
+
+    preflight.check_study_file(st.study_path(str(name)))
+    return st.load_study(name)
 
 
 @app.command("show")
 def show(name: NameArg) -> None:
     """Rows, their overrides and config hashes (nothing runs)."""
-    s = st.load_study(name)
+    from orchestrator import study as st
+
+    s = load_checked(name)
     stdout_console.print(f"[bold]{s.name}[/]  {s.spec.description}\n[dim]{s.path}[/]")
     table = Table()
     table.add_column("row")
@@ -65,8 +92,11 @@ def show(name: NameArg) -> None:
 @app.command("plan")
 def plan(name: NameArg, storage: StorageOpt = None, workers: WorkersOpt = None) -> None:
     """Every planned run with its state (done / running / failed / pending) and estimated time."""
-    s = st.load_study(name)
-    entries = st.plan_study(s, storage=storage)
+    from orchestrator import launch as ln
+    from orchestrator import study as st
+
+    s = load_checked(name)
+    entries = ln.plan_study(s, storage=storage)
     stdout_console.print(plan_table(s, entries))
     counts = {k: sum(e.state == k for e in entries) for k in ("done", "running", "failed", "pending")}
     left = st.remaining_seconds(entries, workers=workers or 1)
@@ -105,11 +135,16 @@ def work(name: NameArg, storage: Annotated[str, typer.Option("--storage", help="
 
 def launch(name: str, *, workers: int | None, devices: str | None, storage: str | None, quiet: bool,
             launch: str) -> None:
-    s = st.load_study(name)
+    from orchestrator import launch as ln
+
+    quiet_logging(quiet)
+    s = load_checked(name)
+    preflight_study(s)
+    on_interrupt(same_command())
     live = None if quiet or not console.is_terminal else Live(console=console, refresh_per_second=4, transient=False)
     seen: list[str] = []
 
-    def update(snap: st.Snapshot) -> None:
+    def update(snap: ln.Snapshot) -> None:
         if live is not None:
             live.update(status_view(snap))
         else:  # plain log lines when not on a terminal
@@ -121,7 +156,7 @@ def launch(name: str, *, workers: int | None, devices: str | None, storage: str 
     if live is not None:
         live.start()
     try:
-        result = st.run_study(s, workers=workers, devices=devices, storage=storage, on_update=update,
+        result = ln.run_study(s, workers=workers, devices=devices, storage=storage, on_update=update,
                               launch=launch)  # type: ignore[arg-type]
     finally:
         if live is not None:
@@ -135,13 +170,41 @@ def launch(name: str, *, workers: int | None, devices: str | None, storage: str 
         msg += f"; orchestration overhead {result.overhead_per_run_s:.1f} s/run"
     stdout_console.print(msg)
     for row, seed, h, reason in result.failed:
-        stdout_console.print(f"[red]not finished[/]: {row} seed {seed} ({h}): {reason.splitlines()[0][:200]}")
+        stdout_console.print(f"[red]not finished[/]: {escape(row)} seed {seed} ({h}): "
+                             f"{escape((reason.strip().splitlines() or ['?'])[0][:200])}")
     if not result.complete:
-        stdout_console.print(f"run `i2ploc study run {name}` again to retry / resume what is missing")
-        sys.exit(1)
+        print_error(f"study {s.name}: {len(result.failed) or result.total - result.finished} run(s) not finished; "
+                    f"`i2ploc study run {name}` retries / resumes them")
+        raise typer.Exit(code=1)
 
 
-def status_view(snap: st.Snapshot) -> Group:
+def preflight_study(s: st.Study) -> None:
+    """Before any worker starts: every run's data, batch and pretrained weights; the output folders."""
+    from orchestrator import preflight
+    from orchestrator.launch import finished_hashes
+    from orchestrator.uri import sqlite_path, tracking_uri
+
+    done = finished_hashes(s)
+    todo = [r.config for r in s.unique_runs() if r.config_hash not in done]
+    store = sqlite_path(tracking_uri())
+    outputs = [Path("mlruns"), *([store.parent] if store else [])]
+    preflight.check_runs(todo, outputs=outputs)
+
+
+def preflight_tune(s: st.Study, *, row: str | None) -> None:
+    """Before a tuning worker starts: the tuned rows' data, batch and pretrained weights; the outputs."""
+    from orchestrator import preflight
+    from orchestrator.uri import sqlite_path, tracking_uri
+
+    if s.spec.tune is None:
+        return  # the tuner says so, with the file's name
+    rows = [row] if row else (s.spec.tune.rows or list(s.rows))
+    cfgs = [s.runs_of(r)[0].config for r in rows if s.runs_of(r)]
+    store = sqlite_path(tracking_uri())
+    preflight.check_runs(cfgs, outputs=[Path("mlruns"), *([store.parent] if store else [])])
+
+
+def status_view(snap: ln.Snapshot) -> Group:
     """The live view (pure): study counts, one line per worker, the latest events."""
     elapsed = time.time() - snap.started if snap.started else 0.0
     head = Text.assemble((f"{snap.study}  ", "bold"), (f"done {snap.done}", "green"), "  ",

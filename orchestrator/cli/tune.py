@@ -1,76 +1,89 @@
-"""`i2ploc tune NAME ...` (search) and `i2ploc tune best NAME [--write-row ROW]` (results).
-
-`tune NAME` with no sub-command runs the search: the group below treats a first word that is
-not a sub-command as the study name of the hidden `run` command (a study called "best" is
-`i2ploc tune run best`).
-"""
+"""`i2ploc tune run NAME ...` (search) and `i2ploc tune best NAME [--write-row ROW]` (results)."""
 
 from __future__ import annotations
 
 import time
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import click
 import typer
 from rich.console import Group
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
-from typer.core import TyperGroup
 
-from orchestrator import tune as tn
+from orchestrator.cli.common import (
+    DevicesOpt,
+    QuietOpt,
+    group,
+    on_interrupt,
+    print_error,
+    quiet_logging,
+    same_command,
+)
 from orchestrator.errors import UserError
 from orchestrator.log import console, stdout_console
-from orchestrator.study import load_study
+
+if TYPE_CHECKING:
+    from orchestrator import tune as tn
 
 MAX_ROWS = 15  # trials shown in the live view (the latest ones; the best is always in the header)
 
-
-class _DefaultRun(TyperGroup):
-    """A group whose first argument may be a study name: `tune demo` = `tune run demo`."""
-
-    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
-        if args and not args[0].startswith("-") and args[0] not in self.commands:
-            args = ["run", *args]
-        return super().parse_args(ctx, args)
-
-
-app = typer.Typer(cls=_DefaultRun, no_args_is_help=True, help=(
+app = group(help=(
     "Tune a study's `tune` block with Optuna (pruned, resumable).\n\n"
-    "i2ploc tune NAME [--n-trials N] [--timeout S] [--workers N] [--devices ...] [--storage URL]: run or "
-    "continue the search (options: i2ploc tune run --help).\n\n"
+    "i2ploc tune run NAME [--n-trials N] [--timeout S] [--workers N] [--devices ...] [--storage URL]: run or "
+    "continue the search.\n\n"
     "i2ploc tune best NAME [--write-row ROW]: the best parameters (optionally as a new row of the study file)."))
 
 StorageOpt = Annotated[str | None, typer.Option("--storage", help="Optuna storage URL (default: journal file "
                                                 "under mlruns/queue; postgresql://... across machines).")]
 
 
-@app.command("run", hidden=True)
+@app.command("run")
 def run(
     name: Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")],
     n_trials: Annotated[int | None, typer.Option("--n-trials", min=1, help="Trials per tuned row.")] = None,
     timeout: Annotated[float | None, typer.Option("--timeout", min=1, help="Seconds per tuned row.")] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")] = 1,
-    devices: Annotated[str | None, typer.Option("--devices", help="cpu or GPU indices like 0,1.")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, help="Local worker processes.")] = 1,
+    devices: DevicesOpt = None,
     storage: StorageOpt = None,
     row: Annotated[str | None, typer.Option("--row", help="Tune only this row.")] = None,
     run_fn: Annotated[str | None, typer.Option("--run-fn", hidden=True)] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live view.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Run (or continue) the search of study NAME."""
-    study = load_study(name)
-    live = None if quiet or not console.is_terminal else Live(console=console, refresh_per_second=2, transient=False)
+    from orchestrator import tune as tn
+    from orchestrator.cli.study import load_checked, preflight_tune
+
+    quiet_logging(quiet)
+    study = load_checked(name)
+    if run_fn is None:  # a custom run function (the tests' hook) reads no dataset through the runner
+        preflight_tune(study, row=row)
+    on_interrupt(same_command())
+    latest: list[tn.TuneSnapshot] = []
+
+    def update(snap: tn.TuneSnapshot) -> None:
+        latest[:] = [snap]
+
+    live = None if quiet or not console.is_terminal else Live(
+        console=console, refresh_per_second=2, transient=False,
+        # drawn at every refresh, not only on updates: the clock moves between trial events
+        get_renderable=lambda: render_snapshot(latest[-1]) if latest else Text(f"{study.name}: starting"))
     try:
         if live:
             live.start()
         results = tn.run_tune(study, row=row, n_trials=n_trials, timeout_s=timeout, workers=workers,
                               devices=devices, storage=storage, run_fn=run_fn,
-                              on_update=(lambda s: live.update(render_snapshot(s))) if live else None)
+                              on_update=update if live else None)
     finally:
         if live:
             live.stop()
     for r in results:
         stdout_console.print(result_line(r), highlight=False)
+    failed = [r.name for r in results if r.complete == 0 and r.failed > 0]
+    if failed:  # every trial of a row failed: the search did not run
+        print_error(f"tune {study.name}: every trial of {', '.join(failed)} failed (see the trials' runs in "
+                    f"MLflow, or -v)")
+        raise typer.Exit(code=1)
 
 
 @app.command("best")
@@ -81,7 +94,10 @@ def best(
     storage: StorageOpt = None,
 ) -> None:
     """Print the best parameters; --write-row adds them to the study file as a named row."""
-    study = load_study(name)
+    from orchestrator import tune as tn
+    from orchestrator.cli.study import load_checked
+
+    study = load_checked(name)
     found = tn.best_params(study, row=row, storage=storage)
     for b in found:
         stdout_console.print(best_table(b))

@@ -3,7 +3,9 @@
 The MLflow server reads the project's tracking store (MLFLOW_TRACKING_URI or the default SQLite
 file); optuna-dashboard reads the Optuna storage of the studies' queues and tuning (the given
 --storage, the journal file of --study, else the most recently written journal under
-mlruns/queue). Both are child processes in their own process groups, stopped on Ctrl-C.
+mlruns/queue). Both are child processes in their own process groups, stopped on Ctrl-C, SIGTERM
+or SIGHUP alike. The ports are checked before anything starts: a taken port is a one-line error
+at once, not a server that dies after its start-up.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -25,11 +28,9 @@ from typing import Annotated
 
 import typer
 
-from orchestrator import tracking
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
-from orchestrator.storage import DEFAULT_QUEUE_DIR, default_journal_path, open_storage
-from orchestrator.uri import artifact_root, is_remote
+from orchestrator.uri import artifact_root, is_remote, tracking_uri
 
 log = logging.getLogger(__name__)
 HOST = "127.0.0.1"  # never another interface: the stores hold unpublished results
@@ -46,6 +47,8 @@ class Servers:
 
 def dashboard_storage(*, storage: str | None, study: str | None, queue_dir: Path | None = None) -> str | None:
     """What optuna-dashboard should open (a journal path or an RDB URL); None when nothing exists yet."""
+    from orchestrator.storage import DEFAULT_QUEUE_DIR, default_journal_path, open_storage
+
     if storage:
         return open_storage(storage, study=study or "ui", parallel=False).url  # validates the URL
     if study:
@@ -55,6 +58,16 @@ def dashboard_storage(*, storage: str | None, study: str | None, queue_dir: Path
         return str(path)
     journals = sorted((queue_dir or DEFAULT_QUEUE_DIR).glob("*.journal"), key=lambda p: p.stat().st_mtime)
     return str(journals[-1]) if journals else None
+
+
+def check_port_free(port: int, *, option: str) -> None:
+    """UserError unless `port` can be bound on 127.0.0.1 now (what the server would do seconds later)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((HOST, port))
+        except OSError as err:
+            raise UserError(f"{option} {port}: {HOST}:{port} is already in use ({err.strerror}); "
+                            f"pick another with {option}") from None
 
 
 def _executable(name: str) -> str:
@@ -107,8 +120,13 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
           study: str | None = None, queue_dir: Path | None = None, ready_timeout_s: float = 90.0,
           log_dir: Path | None = None) -> Iterator[Servers]:
     """Start both servers, wait until they answer HTTP, yield their addresses, stop them on exit."""
-    uri = tracking.tracking_uri()
+    uri = tracking_uri()
+    if not is_remote(uri):
+        check_port_free(port, option="--port")
     target = dashboard_storage(storage=storage, study=study, queue_dir=queue_dir)
+    dport = dashboard_port or port + 1
+    if target is not None:
+        check_port_free(dport, option="--port")
     procs: list[subprocess.Popen[bytes]] = []
     out = (lambda name: open(log_dir / f"{name}.log", "wb")) if log_dir else (lambda name: subprocess.DEVNULL)
     try:
@@ -122,7 +140,6 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
             mlflow_url = f"http://{HOST}:{port}"
         dashboard_url = None
         if target is not None:
-            dport = dashboard_port or port + 1
             cmd = [_executable("optuna-dashboard"), target, "--host", HOST, "--port", str(dport), "--quiet"]
             procs.append(subprocess.Popen(cmd, stdout=out("optuna-dashboard"), stderr=subprocess.STDOUT,
                                           start_new_session=True))
@@ -140,28 +157,45 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
             _stop(p)
 
 
+def _stop_on_signal(signum: int, frame: object) -> None:
+    # SIGTERM / SIGHUP (a closed terminal, `kill`, a service manager) stop the servers as Ctrl-C does;
+    # a second signal must not interrupt the servers' shutdown.
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
 def ui(
-    port: Annotated[int, typer.Option("--port", help="MLflow port; optuna-dashboard uses the next one.")] = 5000,
+    port: Annotated[int, typer.Option("--port", min=1, max=65534,
+                                      help="MLflow port; optuna-dashboard uses the next one.")] = 5000,
     storage: Annotated[str | None, typer.Option("--storage", help="Optuna storage URL for the dashboard.")] = None,
     study: Annotated[str | None, typer.Option("--study", help="Show this study's journal in the dashboard.")] = None,
 ) -> None:
-    """Start the MLflow UI and optuna-dashboard on 127.0.0.1; Ctrl-C stops both."""
-    with serve(port=port, storage=storage, study=study) as s:
-        if s.mlflow_url:
-            stdout_console.print(f"MLflow UI:        {s.mlflow_url}   (store {s.tracking_uri})", highlight=False)
-        else:
-            stdout_console.print(f"MLflow UI:        {s.tracking_uri}   (MLFLOW_TRACKING_URI: already a server)",
-                                 highlight=False)
-        if s.dashboard_url:
-            stdout_console.print(f"optuna-dashboard: {s.dashboard_url}   (storage {s.storage})", highlight=False)
-        else:
-            log.warning("optuna-dashboard not started: no Optuna storage yet under %s (run `i2ploc tune NAME` "
-                        "or `i2ploc study run NAME`, or pass --storage)", DEFAULT_QUEUE_DIR)
-        stdout_console.print("Ctrl-C stops both.", highlight=False)
-        try:
+    """Start the MLflow UI and optuna-dashboard on 127.0.0.1; Ctrl-C (or SIGTERM / SIGHUP) stops both."""
+    from orchestrator.storage import DEFAULT_QUEUE_DIR
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _stop_on_signal)
+    try:
+        with serve(port=port, storage=storage, study=study) as s:
+            if s.mlflow_url:
+                stdout_console.print(f"MLflow UI:        {s.mlflow_url}   (store {s.tracking_uri})", highlight=False)
+            else:
+                stdout_console.print(f"MLflow UI:        {s.tracking_uri}   (MLFLOW_TRACKING_URI: already a server)",
+                                     highlight=False)
+            if s.dashboard_url:
+                stdout_console.print(f"optuna-dashboard: {s.dashboard_url}   (storage {s.storage})", highlight=False)
+            else:
+                log.warning("optuna-dashboard not started: no Optuna storage yet under %s (run `i2ploc tune run "
+                            "NAME` or `i2ploc study run NAME`, or pass --storage)", DEFAULT_QUEUE_DIR)
+            stdout_console.print("Ctrl-C stops both.", highlight=False)
             while all(p.poll() is None for p in s.processes):
                 time.sleep(0.5)
             dead = [p.args[0] for p in s.processes if p.poll() is not None]
             raise UserError(f"{', '.join(map(str, dead))} stopped unexpectedly")
-        except KeyboardInterrupt:
-            stdout_console.print("stopping", highlight=False)
+    except KeyboardInterrupt:
+        stdout_console.print("stopped", highlight=False)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

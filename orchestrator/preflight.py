@@ -1,0 +1,147 @@
+"""Checks made before any run or worker starts: what would otherwise fail seconds or minutes later.
+
+The CLI calls these for `train`, `eval`, `study run / work` and `tune run` before a process is
+spawned or an MLflow run is created. Each raises a UserError (one line, exit 2) naming the file,
+key or value at fault; none writes anything. Every check is cheap: the dataset probe reads
+dataset.yaml and the index files only (`data check` reads every image and submap), and the model
+is built only to try a `model.pretrained` file.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from orchestrator.errors import ConfigError, DataError, UserError
+
+if TYPE_CHECKING:
+    from orchestrator.config import RunConfig
+    from orchestrator.data.format import PreparedDataset
+
+
+def check_writable(folder: Path, *, what: str) -> None:
+    """`folder` (named `what` in the message) is a writable folder, or could be created (its nearest existing parent takes a file)."""
+    path = Path(folder).absolute()
+    probe = path
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UserError(f"{what}: {probe} is not a folder")
+    try:
+        # A real file, removed at once: permission bits say nothing for root or on /proc-like mounts.
+        with tempfile.TemporaryFile(dir=probe, prefix=".i2ploc-probe-"):
+            pass
+    except OSError as err:
+        raise UserError(f"{what}: cannot write in {probe} ({err.strerror or type(err).__name__})") from None
+
+
+def check_output_file(path: Path, *, what: str) -> None:
+    """A file about to be written: not a folder, and its folder exists or can be made, and takes files."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path}: is a folder, not a file")
+    check_writable(path.parent, what=f"{what} {path}")
+
+
+def check_data(path: str | Path) -> PreparedDataset:
+    """The prepared dataset at `path` exists and its dataset.yaml and index files parse (DataError otherwise)."""
+    from orchestrator.data.format import open_dataset
+
+    root = Path(path)
+    if not root.is_dir():
+        raise DataError(f"data.path {str(path)!r}: no such folder (create it with `i2ploc data synth`)")
+    return open_dataset(root)
+
+
+def check_train_batches(cfg: RunConfig, *, dataset: PreparedDataset) -> None:
+    """The train split holds at least one full batch (the loader drops a last short batch)."""
+    from orchestrator.data.datasets import resolve_splits
+
+    splits = resolve_splits(dataset=dataset, data=cfg.data)
+    pairs = sum(len(dataset.sequences[name].frames) for name in splits["train"])
+    if cfg.train.epochs > 0 and pairs < cfg.train.batch_size:
+        raise ConfigError(f"train.batch_size={cfg.train.batch_size} is larger than the train split of "
+                          f"{dataset.root} ({pairs} pairs in {', '.join(splits['train'])}): no batch to train on")
+
+
+def check_pretrained(cfg: RunConfig) -> None:
+    """`model.pretrained`, when set, loads (weights_only) and fits the model's image tower."""
+    if not cfg.model.pretrained:
+        return
+    from models.i2ploc import build_model
+    from models.image_tower import CheckpointError
+
+    try:
+        build_model(cfg.model)
+    except CheckpointError as err:
+        raise ConfigError(f"model.pretrained: {err}") from None
+
+
+def check_run(cfg: RunConfig, *, outputs: Iterable[Path] = ()) -> None:
+    """Everything a training run needs before it starts: data, a batch, pretrained weights, outputs."""
+    check_runs([cfg], outputs=outputs)
+
+
+def check_runs(cfgs: Iterable[RunConfig], *, outputs: Iterable[Path] = ()) -> None:
+    """check_run for many configs (a study), each dataset and pretrained file checked once."""
+    for folder in outputs:
+        check_writable(folder, what=f"output folder {folder}")
+    datasets: dict[str, PreparedDataset] = {}
+    seen_batches: set[tuple] = set()
+    seen_models: set[str] = set()
+    for cfg in cfgs:
+        if cfg.data.path not in datasets:
+            datasets[cfg.data.path] = check_data(cfg.data.path)
+        key = (cfg.data.path, cfg.data.train_sequences, cfg.data.val_sequences, cfg.data.test_sequences,
+               cfg.train.batch_size, cfg.train.epochs > 0)
+        if key not in seen_batches:
+            seen_batches.add(key)
+            check_train_batches(cfg, dataset=datasets[cfg.data.path])
+        model_key = cfg.model.model_dump_json()
+        if cfg.model.pretrained and model_key not in seen_models:
+            seen_models.add(model_key)
+            check_pretrained(cfg)
+
+
+def check_study_file(path: Path) -> None:
+    """The study file is UTF-8 YAML with no key given twice (ConfigError naming the line)."""
+    from orchestrator.yamlio import load_yaml
+
+    load_yaml(path)
+
+
+def check_checkpoint(path: Path) -> None:
+    """`path` is a complete i2ploc checkpoint: it loads (weights_only), its config validates and its
+    weights fit the model that config builds. UserError (one line) otherwise."""
+    from pydantic import ValidationError
+
+    from models.i2ploc import build_model
+    from orchestrator.config import RunConfig, format_validation_error
+    from orchestrator.train import load_checkpoint
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"--checkpoint {path}: no such file")
+    try:
+        ckpt = load_checkpoint(path)
+    except Exception as err:  # pickle / zip / format errors all mean "not a checkpoint of ours"
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise UserError(f"--checkpoint {path}: not an i2ploc checkpoint ({first[:160]})") from None
+    missing = [k for k in ("config", "model") if k not in ckpt]
+    if missing:
+        raise UserError(f"--checkpoint {path}: incomplete i2ploc checkpoint (no {' and no '.join(missing)})")
+    try:
+        cfg = RunConfig.model_validate(ckpt["config"])
+    except ValidationError as err:
+        raise UserError(f"--checkpoint {path}: its config does not validate: "
+                        f"{format_validation_error(err, source='config')}") from None
+    if not isinstance(ckpt["model"], dict):
+        raise UserError(f"--checkpoint {path}: 'model' is not a state dict")
+    model = build_model(cfg.model.model_copy(update={"pretrained": None}))
+    try:
+        model.load_state_dict(ckpt["model"], strict=True)
+    except (RuntimeError, TypeError, ValueError) as err:
+        first = " ".join(str(err).split())
+        raise UserError(f"--checkpoint {path}: its weights do not fit its config's model ({first[:200]})") from None
