@@ -14,24 +14,16 @@ Guarantees, and how:
 - No run executes twice at once: a popped trial only runs when it is the lowest-numbered
   WAITING/live-RUNNING trial of its config hash (duplicates can appear when two launches sync
   the queue at the same time); the others are PRUNED as duplicates.
-- A dead worker releases its run: every running trial carries a lease (host, pid, heartbeat).
-  A trial is stale when its pid is gone (same host: detected at once, e.g. after kill -9) or its
-  heartbeat is older than the grace period (other hosts; PostgreSQL also has Optuna's native
-  heartbeat). Stale trials are failed and re-enqueued; the next worker resumes the run from
-  `run_dir/last.pt` inside the same MLflow run.
+- A dead worker releases its run: every running trial carries a lease (orchestrator.workers:
+  host, pid, heartbeat, shared with the tuner). Stale trials are failed and re-enqueued; the next
+  worker resumes the run from `run_dir/last.pt` inside the same MLflow run.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 import logging
-import multiprocessing as mp
-import os
 import platform
-import signal
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -42,23 +34,24 @@ import optuna
 from optuna.exceptions import UpdateFinishedTrialError
 from optuna.trial import FrozenTrial, TrialState
 
+from orchestrator import tags as T
+from orchestrator import workers as w
 from orchestrator.config import RunConfig, config_hash
 from orchestrator.errors import UserError
-from orchestrator.storage import CORE_ATTRS, QueueStorage, fail_stale_native, open_storage
+from orchestrator.storage import CORE_ATTRS, QueueStorage, open_storage
 from orchestrator.study import PlannedRun
+from orchestrator.workers import A_BEAT, A_HOST, A_OUTCOME, A_PID, A_WORKER, RELEASED
 
 log = logging.getLogger(__name__)
 
-DEFAULT_RUN_FN = "orchestrator.runner:execute_run"
-CHECKPOINTS = Path("mlruns") / "checkpoints"
-# user-attr keys of a queue trial
+# user-attr keys of a queue trial (the lease keys A_HOST, A_PID, A_WORKER, A_BEAT are the workers')
 A_HASH, A_ROW, A_SEED, A_CONFIG, A_ATTEMPT = CORE_ATTRS + ("attempt",)
-A_HOST, A_PID, A_WORKER, A_BEAT, A_OUTCOME, A_RUN_ID, A_ERROR, A_DURATION = (
-    "host", "pid", "worker", "heartbeat", "outcome", "run_id", "error", "duration_s")
-# outcomes (user attr `outcome` of a finished queue trial)
-FINISHED, FAILED, KILLED, RELEASED, DUPLICATE, ALREADY_DONE, INTERRUPTED = (
-    "FINISHED", "FAILED", "KILLED", "released", "duplicate", "already-finished", "interrupted")
-TAG_ROW, TAG_SEED, TAG_HASH, TAG_STUDY = "i2ploc.row", "i2ploc.seed", "i2ploc.config_hash", "i2ploc.study"
+A_RUN_ID, A_ERROR, A_DURATION = "run_id", "error", "duration_s"
+# outcomes (user attr `outcome` of a finished queue trial); RELEASED is the workers'
+FINISHED, FAILED, KILLED, DUPLICATE, ALREADY_DONE, INTERRUPTED = (
+    "FINISHED", "FAILED", "KILLED", "duplicate", "already-finished", "interrupted")
+__all__ = ["A_BEAT", "A_HOST", "A_PID", "A_WORKER", "Job", "Queue", "RELEASED", "StudyWorkerSpec", "WorkerEvent",
+           "queue_name", "start_workers", "worker_main"]
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -97,7 +90,7 @@ class Queue:
         return self.storage.get_all_trials(self.study_id, deepcopy=False, states=tuple(states) if states else None)
 
     def is_stale(self, t: FrozenTrial, *, now: float | None = None) -> bool:
-        return is_stale(t, host=self.host, grace_s=self.qs.grace_s, now=now)
+        return w.is_stale(t, host=self.host, grace_s=self.qs.grace_s, now=now)
 
     def counts(self, *, finished_hashes: Iterable[str] = ()) -> dict[str, int]:
         """done / running / pending / failed, one per config hash (the latest trial of a hash decides)."""
@@ -148,17 +141,8 @@ class Queue:
 
     def release_stale(self) -> list[int]:
         """Fail the trials of dead workers and put a fresh copy of each back in the queue."""
-        fail_stale_native(self.optuna)  # PostgreSQL heartbeat (its callback re-enqueues a copy)
         released = []
-        for t in self.trials(states=(TrialState.RUNNING,)):
-            if not self.is_stale(t):
-                continue
-            try:
-                self.storage.set_trial_user_attr(t._trial_id, A_OUTCOME, RELEASED)
-                if not self.storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL):
-                    continue
-            except UpdateFinishedTrialError:
-                continue  # another process released it (or the worker finished) first
+        for t in w.release_stale(self.optuna, host=self.host, grace_s=self.qs.grace_s):
             attrs = t.user_attrs
             log.warning("worker %s of run %s (%s seed %s) is gone: run re-queued",
                         attrs.get(A_WORKER, "?"), attrs.get(A_HASH), attrs.get(A_ROW), attrs.get(A_SEED))
@@ -176,10 +160,7 @@ class Queue:
                     continue
             except UpdateFinishedTrialError:
                 continue
-            now = time.time()
-            # pid last: its presence is what makes other processes judge the lease
-            for key, value in ((A_BEAT, now), (A_HOST, self.host), (A_WORKER, worker), (A_PID, os.getpid())):
-                self.storage.set_trial_user_attr(t._trial_id, key, value)
+            w.lease(self.storage, t._trial_id, worker=worker, host=self.host, native=self.native)
             attrs = t.user_attrs
             try:
                 cfg = RunConfig.model_validate(json.loads(attrs[A_CONFIG]))
@@ -203,10 +184,10 @@ class Queue:
                     return True
         return False
 
-    def heartbeat(self, job: Job) -> None:
-        self.storage.set_trial_user_attr(job.trial_id, A_BEAT, time.time())
-        if self.qs.heartbeat_s is not None:
-            self.storage.record_heartbeat(job.trial_id)  # Optuna's own (RDB): fail_stale_trials reads it
+    @property
+    def native(self) -> bool:
+        """Does the storage keep Optuna's own heartbeat (RDB)?"""
+        return self.qs.heartbeat_s is not None
 
     def has_live_running(self) -> bool:
         return any(not self.is_stale(t) for t in self.trials(states=(TrialState.RUNNING,)))
@@ -215,9 +196,8 @@ class Queue:
                      run_id: str | None = None, error: str | None = None, duration_s: float | None = None) -> bool:
         """Record the outcome on the trial; False when the trial was already finished (released as stale)."""
         try:
-            for key, v in ((A_OUTCOME, outcome), (A_RUN_ID, run_id), (A_ERROR, error), (A_DURATION, duration_s)):
-                if v is not None:
-                    self.storage.set_trial_user_attr(trial_id, key, v[:2000] if isinstance(v, str) else v)
+            w.set_attrs(self.storage, trial_id,
+                        {A_OUTCOME: outcome, A_RUN_ID: run_id, A_ERROR: error, A_DURATION: duration_s})
             values = [value if value is not None else 0.0] if state == TrialState.COMPLETE else None
             self.storage.set_trial_state_values(trial_id, state=state, values=values)
             return True
@@ -225,57 +205,13 @@ class Queue:
             return False
 
 
-def is_stale(t: FrozenTrial, *, host: str, grace_s: float, now: float | None = None) -> bool:
-    """A RUNNING trial whose worker is gone (pid dead on this host) or silent past the grace period.
+# ---------------------------------------------------------------------------- the study worker
+@dataclass(frozen=True, kw_only=True)
+class StudyWorkerSpec(w.WorkerSpec):
+    """A study worker: the shared worker settings plus the study it pulls runs of."""
 
-    Shared by the study queue and the tuner: both lease trials with the same user attrs.
-    """
-    if t.state != TrialState.RUNNING:
-        return False
-    attrs = t.user_attrs
-    now = time.time() if now is None else now
-    if A_PID not in attrs:
-        # popped but not yet leased (a worker between its pop and its first attr write)
-        started = t.datetime_start.timestamp() if t.datetime_start else now
-        return now - started > grace_s
-    if attrs.get(A_HOST) == host:
-        return not pid_alive(int(attrs[A_PID]))
-    return now - float(attrs.get(A_BEAT, 0.0)) > grace_s
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # exists, belongs to someone else
-    try:  # a killed child that its parent has not reaped yet is a zombie: gone for our purpose
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
-# ---------------------------------------------------------------------------- workers
-@dataclass(frozen=True)
-class WorkerSpec:
-    """Everything a worker process needs (picklable: workers start with the spawn method)."""
-
-    index: int
-    device: str  # "cpu" or a CUDA device index
-    threads: int  # torch intra-op threads
     study: str
-    storage_url: str | None
-    queue_dir: str | None
     experiment: str
-    parent_run_id: str | None
-    checkpoints: str
-    run_fn: str = DEFAULT_RUN_FN  # "module:function" with execute_run's signature
-    tracking_uri: str | None = None
-    poll_s: float = 1.0
-    grace_s: int | None = None
-    heartbeat_s: float = 10.0
 
 
 @dataclass
@@ -293,35 +229,13 @@ class WorkerEvent:
     time: float = field(default_factory=time.time)
 
 
-def load_run_fn(spec: str) -> Callable[..., Any]:
-    module, _, name = spec.partition(":")
-    if not module or not name:
-        raise ValueError(f"run function must be 'module:function', got {spec=}")
-    return getattr(importlib.import_module(module), name)
-
-
-def worker_main(spec: WorkerSpec, events: Any = None) -> int:
+def worker_main(spec: StudyWorkerSpec, events: Any = None) -> int:
     """A worker process: pull runs until the queue is empty and nobody else is running. Returns #failed."""
-    # Bind the device before torch is imported anywhere in this process.
-    os.environ["CUDA_VISIBLE_DEVICES"] = "" if spec.device == "cpu" else spec.device
-    os.environ["OMP_NUM_THREADS"] = str(spec.threads)
-    os.environ["MKL_NUM_THREADS"] = str(spec.threads)
-    if spec.tracking_uri:
-        os.environ["MLFLOW_TRACKING_URI"] = spec.tracking_uri
-    # Ctrl-C reaches every process of the terminal's group; SIGTERM (from the launcher) acts the same.
-    signal.signal(signal.SIGTERM, raise_interrupt)
-    signal.signal(signal.SIGINT, raise_interrupt)
+    run_fn = w.prepare_process(spec)  # device and threads bound before torch is imported anywhere here
     from orchestrator import tracking
-    from orchestrator.log import setup_logging
 
-    setup_logging(quiet=True)  # a worker's warnings (released runs, failures) reach the terminal
-    run_fn = load_run_fn(spec.run_fn)
-    if "torch" in sys.modules:  # the run function uses torch: it read OMP_NUM_THREADS, make sure anyway
-        sys.modules["torch"].set_num_threads(spec.threads)
-    kwargs: dict[str, Any] = {} if spec.grace_s is None else {"grace_s": spec.grace_s}
-    queue = Queue(open_storage(spec.storage_url, study=spec.study,
-                               queue_dir=Path(spec.queue_dir) if spec.queue_dir else None, **kwargs), study=spec.study)
-    name = f"{queue.host}:{os.getpid()}/w{spec.index}"
+    queue = Queue(open_storage(spec.storage_url, study=spec.study, **spec.storage_kwargs()), study=spec.study)
+    name = w.worker_name(spec.index, host=queue.host)
     emit = _emitter(events, spec.index)
     failed = 0
     try:
@@ -339,7 +253,7 @@ def worker_main(spec: WorkerSpec, events: Any = None) -> int:
                 queue.finish_trial(job.trial_id, state=TrialState.PRUNED, outcome=DUPLICATE)
                 continue
             if any(r.status == "FINISHED"
-                   for r in tracking.find_runs(experiment=spec.experiment, tags={TAG_HASH: job.config_hash})):
+                   for r in tracking.find_runs(experiment=spec.experiment, tags={T.CONFIG_HASH: job.config_hash})):
                 queue.finish_trial(job.trial_id, state=TrialState.PRUNED, outcome=ALREADY_DONE)
                 continue
             if not _run_job(job, spec=spec, queue=queue, run_fn=run_fn, emit=emit):
@@ -351,15 +265,12 @@ def worker_main(spec: WorkerSpec, events: Any = None) -> int:
     return failed
 
 
-def _run_job(job: Job, *, spec: WorkerSpec, queue: Queue, run_fn: Callable[..., Any],
+def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[..., Any],
              emit: Callable[[WorkerEvent], None]) -> bool:
     """Execute one run under a heartbeat; record its outcome on the trial. True when it finished."""
     epochs = job.config.train.epochs
     emit(WorkerEvent(worker=spec.index, kind="start", row=job.row, seed=job.seed, config_hash=job.config_hash,
                      epochs=epochs))
-    stop = threading.Event()
-    beat = threading.Thread(target=_beat, args=(queue, job, stop, spec.heartbeat_s), daemon=True)
-    beat.start()
 
     def on_epoch(epoch: int, metrics: Mapping[str, float]) -> None:
         emit(WorkerEvent(worker=spec.index, kind="epoch", row=job.row, seed=job.seed,
@@ -367,16 +278,17 @@ def _run_job(job: Job, *, spec: WorkerSpec, queue: Queue, run_fn: Callable[..., 
 
     t0 = time.monotonic()
     try:
-        outcome = run_fn(
-            job.config,
-            run_dir=Path(spec.checkpoints) / spec.study / job.config_hash,
-            experiment=spec.experiment,
-            run_name=f"{job.row} seed={job.seed}",
-            tags={TAG_ROW: job.row, TAG_SEED: str(job.seed), TAG_HASH: job.config_hash, TAG_STUDY: spec.study},
-            parent_run_id=spec.parent_run_id,
-            epoch_callback=on_epoch,
-            quiet=True,
-        )
+        with w.heartbeat(queue.storage, job.trial_id, every=spec.heartbeat_s, native=queue.native):
+            outcome = run_fn(
+                job.config,
+                run_dir=Path(spec.checkpoints) / spec.study / job.config_hash,
+                experiment=spec.experiment,
+                run_name=f"{job.row} seed={job.seed}",
+                tags={T.ROW: job.row, T.SEED: str(job.seed), T.CONFIG_HASH: job.config_hash, T.STUDY: spec.study},
+                parent_run_id=spec.parent_run_id,
+                epoch_callback=on_epoch,
+                quiet=True,
+            )
     except KeyboardInterrupt:
         queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=INTERRUPTED,
                            duration_s=time.monotonic() - t0)
@@ -390,13 +302,10 @@ def _run_job(job: Job, *, spec: WorkerSpec, queue: Queue, run_fn: Callable[..., 
         emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                          status=FAILED, error=str(err)))
         return False
-    finally:
-        stop.set()
-        beat.join(timeout=5)
     ok = outcome.status == "FINISHED"
     # In a study nothing stops a run on purpose, so KILLED means interrupted: run it again later.
     status = INTERRUPTED if outcome.status == "KILLED" else outcome.status
-    value = outcome.metrics.get("test/recall@1") if ok else None
+    value = outcome.metrics.get(T.TEST_RECALL_1) if ok else None
     recorded = queue.finish_trial(
         job.trial_id, state=TrialState.COMPLETE if ok else TrialState.FAIL,
         outcome=status, value=value if value is not None and value == value else 0.0,
@@ -408,16 +317,6 @@ def _run_job(job: Job, *, spec: WorkerSpec, queue: Queue, run_fn: Callable[..., 
     emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                      status=outcome.status, duration_s=outcome.duration_s, error=outcome.error or ""))
     return ok
-
-
-def _beat(queue: Queue, job: Job, stop: threading.Event, every: float) -> None:
-    while not stop.wait(every):
-        try:
-            queue.heartbeat(job)
-        except UpdateFinishedTrialError:
-            return  # released as stale by someone else: nothing left to keep alive
-        except Exception:  # a storage hiccup must not kill the run; the next beat retries
-            log.debug("heartbeat failed", exc_info=True)
 
 
 def _emitter(events: Any, index: int) -> Callable[[WorkerEvent], None]:
@@ -433,60 +332,5 @@ def _emitter(events: Any, index: int) -> Callable[[WorkerEvent], None]:
     return emit
 
 
-def raise_interrupt(signum: int, frame: Any) -> None:
-    # Once: Ctrl-C (SIGINT) and the launcher's SIGTERM both arrive, and a second interrupt must
-    # not cut short the first one's clean-up (marking the run KILLED and the trial interrupted).
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    raise KeyboardInterrupt
-
-
-# ---------------------------------------------------------------------------- launcher side
-def parse_devices(devices: str | None, *, workers: int | None) -> list[str]:
-    """`cpu` / `0,1,...` / None (every GPU if any, else cpu) -> one device per worker."""
-    if devices is None or devices.strip() == "":
-        ngpu = _cuda_count()
-        base = [str(i) for i in range(ngpu)] if ngpu else ["cpu"]
-    elif devices.strip().lower() == "cpu":
-        base = ["cpu"]
-    else:
-        base = [d.strip() for d in devices.split(",") if d.strip()]
-        if not base or not all(d.isdigit() for d in base):
-            raise UserError(f"--devices {devices!r}: expected 'cpu' or GPU indices like 0,1")
-    n = workers if workers is not None else (len(base) if base != ["cpu"] else 1)
-    if n < 1:
-        raise UserError(f"--workers {workers}: need at least 1")
-    return [base[i % len(base)] for i in range(n)]
-
-
-def _cuda_count() -> int:
-    # Counting GPUs without importing torch in the launcher (so workers still choose their own device).
-    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
-    if visible is not None:
-        return len([d for d in visible.split(",") if d.strip()])
-    try:
-        return len([p for p in Path("/proc/driver/nvidia/gpus").iterdir()])
-    except OSError:
-        return 0
-
-
-def cpu_threads(workers: int) -> int:
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count() or 1
-    return max(1, cores // max(1, workers))
-
-
-def start_workers(specs: Sequence[WorkerSpec], *, events: Any) -> list[mp.process.BaseProcess]:
-    ctx = mp.get_context("spawn")  # fork would copy open storage connections and torch threads
-    procs = []
-    for s in specs:
-        p = ctx.Process(target=worker_main, args=(s, events), name=f"i2ploc-worker-{s.index}", daemon=False)
-        p.start()
-        procs.append(p)
-    return procs
-
-
-def event_queue() -> Any:
-    return mp.get_context("spawn").Queue()
+def start_workers(specs: Sequence[StudyWorkerSpec], *, events: Any) -> list[Any]:
+    return w.spawn(worker_main, [(s, events) for s in specs], name="i2ploc-worker")

@@ -17,16 +17,13 @@ from typing import Literal
 from urllib.parse import urlsplit
 
 import optuna
-from optuna.storages import RDBStorage, fail_stale_trials
+from optuna.storages import RDBStorage
 from optuna.storages.journal import JournalFileBackend, JournalStorage
 
 from orchestrator.errors import UserError
 from orchestrator.uri import is_sqlite
+from orchestrator.workers import GRACE_S, HEARTBEAT_S
 
-# A worker records a heartbeat every HEARTBEAT_S; a trial silent for GRACE_S is stale. The grace
-# is generous because a false "stale" would let a second worker start the same run.
-HEARTBEAT_S = 10
-GRACE_S = 60
 DEFAULT_QUEUE_DIR = Path("mlruns") / "queue"
 # The user attrs that say what a queued trial is; a re-queued copy keeps these and nothing else
 # (not the dead worker's lease, which would make the copy look stale the moment it is popped).
@@ -135,10 +132,3 @@ def requeue_copy(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
     keep = {k: trial.user_attrs[k] for k in CORE_ATTRS if k in trial.user_attrs}
     if keep:
         study.enqueue_trial(params={}, user_attrs={**keep, "attempt": int(trial.user_attrs.get("attempt", 1)) + 1})
-
-
-def fail_stale_native(study: optuna.Study) -> None:
-    """Optuna's own heartbeat check (RDB storages; a no-op for journal files)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # fail_stale_trials is marked experimental
-        fail_stale_trials(study)

@@ -18,9 +18,11 @@ from optuna.trial import TrialState
 
 from orchestrator import queue as q
 from orchestrator import tracking
+from orchestrator import workers as w
 from orchestrator.errors import UserError
 from orchestrator.storage import StorageError, open_storage
-from orchestrator.study import load_study, run_study
+from orchestrator.launch import run_study
+from orchestrator.study import load_study
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
@@ -149,12 +151,12 @@ def test_joining_workers_do_not_retry_failed_runs_but_a_new_launch_does(ws: Path
     ("cpu", 2, ["cpu", "cpu"]), ("0,1", None, ["0", "1"]), ("0,1", 3, ["0", "1", "0"]), ("cpu", None, ["cpu"]),
 ])
 def test_devices_map_one_per_worker(devices: str, workers: int | None, expected: list[str]) -> None:
-    assert q.parse_devices(devices, workers=workers) == expected
+    assert w.parse_devices(devices, workers=workers) == expected
 
 
 def test_bad_devices_are_user_errors() -> None:
     with pytest.raises(UserError, match="--devices"):
-        q.parse_devices("gpu0", workers=None)
+        w.parse_devices("gpu0", workers=None)
 
 
 # ----------------------------------------------------------------------------- real workers
@@ -200,7 +202,7 @@ def test_postgres_two_workers_run_each_run_once(ws: Path, postgres_url: str) -> 
 def _kill_and_resume(ws: Path, storage: str | None, name: str) -> None:
     _write_study(ws, epochs=8, name=name)
     study = load_study(name)
-    code = ("import sys\nfrom orchestrator.study import load_study, run_study\n"
+    code = ("import sys\nfrom orchestrator.launch import run_study\nfrom orchestrator.study import load_study\n"
             f"r = run_study(load_study({name!r}), workers=2, devices='cpu', storage=sys.argv[1] or None, "
             f"run_fn={RUN_FN!r}, log_report=False)\nsys.exit(0 if r.complete else 1)\n")
     proc = subprocess.Popen([sys.executable, "-c", code, storage or ""], cwd=ws)

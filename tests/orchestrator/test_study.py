@@ -284,7 +284,7 @@ def test_live_view_shows_counts_and_each_workers_run() -> None:
     from rich.console import Console
 
     from orchestrator.cli.study import status_view
-    from orchestrator.study import Snapshot, WorkerView
+    from orchestrator.launch import Snapshot, WorkerView
 
     snap = Snapshot(study="t", total=4, done=1, running=1, pending=2, started=time.time() - 5,
                     workers={0: WorkerView(device="cpu", row="Attn", seed=1, config_hash="abc123", epoch=2, epochs=4,

@@ -21,6 +21,7 @@ import yaml
 from optuna.trial import TrialState
 from typer.testing import CliRunner
 
+from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator import tune as tn
 from orchestrator.errors import ConfigError
@@ -84,7 +85,7 @@ def optuna_trials(study_name: str, *, row: str = "full", storage: str | None = N
 
 
 def child_runs(experiment: str) -> list[tracking.RunSummary]:
-    return [r for r in tracking.find_runs(experiment=experiment) if r.tags.get(tn.TAG_KIND) == tn.TRIAL_KIND]
+    return [r for r in tracking.find_runs(experiment=experiment) if r.tags.get(T.KIND) == T.TRIAL_KIND]
 
 
 def assert_states_match(trials: list[optuna.trial.FrozenTrial], runs: list[tracking.RunSummary]) -> None:
@@ -92,15 +93,15 @@ def assert_states_match(trials: list[optuna.trial.FrozenTrial], runs: list[track
     state, with the matching MLflow status; every other child run belongs to a released trial."""
     by_trial: dict[str, list[tracking.RunSummary]] = {}
     for r in runs:
-        by_trial.setdefault(r.tags[tn.TAG_TRIAL], []).append(r)
+        by_trial.setdefault(r.tags[T.TRIAL], []).append(r)
     real = [t for t in trials if tn.counted(t) and t.state.is_finished()]
     for t in real:
         rs = by_trial.get(str(t.number), [])
         assert len(rs) == 1, (t.number, t.state, [(r.run_id, r.status) for r in rs])
-        assert rs[0].tags[tn.TAG_STATE] == t.state.name
+        assert rs[0].tags[T.TRIAL_STATE] == t.state.name
         assert rs[0].status == STATUS[t.state.name]
         for k, v in t.params.items():
-            assert rs[0].tags[f"{tn.PARAM_TAG_PREFIX}{k}"] == str(v)
+            assert rs[0].tags[f"{T.PARAM_PREFIX}{k}"] == str(v)
     released = {str(t.number) for t in trials if t.user_attrs.get(tn.A_OUTCOME) == tn.RELEASED}
     stray = set(by_trial) - {str(t.number) for t in real} - released
     assert not stray, stray
@@ -178,11 +179,11 @@ def test_pruning_prunes_and_mlflow_matches(env: Path) -> None:
     # the parent carries the best trial; children hang under it
     parent = tracking.get_run(res.parent_run_id)
     best = max((t for t in trials if t.state == TrialState.COMPLETE), key=lambda t: t.values[0])
-    assert parent.status == "FINISHED" and parent.tags[f"{tn.BEST_TAG_PREFIX}trial"] == str(best.number)
-    assert float(parent.tags[f"{tn.BEST_TAG_PREFIX}value"]) == pytest.approx(best.values[0])
+    assert parent.status == "FINISHED" and parent.tags[f"{T.BEST_PREFIX}trial"] == str(best.number)
+    assert float(parent.tags[f"{T.BEST_PREFIX}value"]) == pytest.approx(best.values[0])
     assert {r.tags[tracking.PARENT_TAG] for r in child_runs("tt")} == {res.parent_run_id}
     # pruned runs stopped early: fewer epochs logged than the budget
-    pruned = [r for r in child_runs("tt") if r.tags[tn.TAG_STATE] == "PRUNED"]
+    pruned = [r for r in child_runs("tt") if r.tags[T.TRIAL_STATE] == "PRUNED"]
     assert all(len(tracking.metric_history(r.run_id, tune_runfns.LOGGED)) < 6 for r in pruned)
 
     # again: the budget is used up, nothing runs, the same parent run is reused
@@ -228,7 +229,7 @@ def _cli(args: list[str], *, env_dir: Path) -> subprocess.Popen[bytes]:
 def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = write_study(env, name="kk", n_trials=5, epochs=4, pruner="none")
     monkeypatch.setenv("I2PLOC_TEST_EPOCH_S", "0.5")
-    proc = _cli(["tune", str(path), "--run-fn", RUN_FN, "-q"], env_dir=env)
+    proc = _cli(["tune", "run", str(path), "--run-fn", RUN_FN, "-q"], env_dir=env)
     deadline = time.time() + 150
     victim = None
     try:
@@ -255,7 +256,7 @@ def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest
     assert optuna_trials("kk")[victim.number].state == TrialState.RUNNING  # left behind by the dead process
 
     monkeypatch.setenv("I2PLOC_TEST_EPOCH_S", "0.01")
-    again = _cli(["tune", str(path), "--run-fn", RUN_FN, "-q"], env_dir=env)
+    again = _cli(["tune", "run", str(path), "--run-fn", RUN_FN, "-q"], env_dir=env)
     assert again.wait(timeout=240) == 0, (env / "cli.log").read_text()[-3000:]
     trials = optuna_trials("kk")
     assert tn.budget_used(trials) == 5
@@ -273,7 +274,7 @@ def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest
     runs = child_runs("kk")
     assert_states_match(trials, runs)
     # one MLflow run for the killed trial and its retry (reopened, not a second run)
-    assert len([r for r in runs if r.tags[tn.TAG_KEY] == key]) == 1
+    assert len([r for r in runs if r.tags[T.TRIAL_KEY] == key]) == 1
 
 
 def test_cli_tune_and_best_write_row(env: Path) -> None:
@@ -282,7 +283,7 @@ def test_cli_tune_and_best_write_row(env: Path) -> None:
     path = write_study(env, name="cc", n_trials=4, epochs=2, pruner="none")
     before = path.read_text()
     runner = CliRunner()
-    r = runner.invoke(app, ["tune", str(path), "--n-trials", "4", "--run-fn", RUN_FN, "-q"])
+    r = runner.invoke(app, ["tune", "run", str(path), "--n-trials", "4", "--run-fn", RUN_FN, "-q"])
     assert r.exit_code == 0, r.output
     assert "tune:cc:full: 4 trials" in r.output
     r = runner.invoke(app, ["tune", "best", str(path)])
@@ -350,7 +351,7 @@ def test_postgres_two_workers_one_killed(env: Path, postgres_url: str, monkeypat
     assert retry.params == victim.params and retry.user_attrs[tn.A_WORKER].endswith("/w0")
     assert retry.state.is_finished() and tn.counted(retry)
     assert_states_match(trials, child_runs(name))
-    assert len([r for r in child_runs(name) if r.tags[tn.TAG_KEY] == victim.user_attrs[tn.A_KEY]]) == 1
+    assert len([r for r in child_runs(name) if r.tags[T.TRIAL_KEY] == victim.user_attrs[tn.A_KEY]]) == 1
     assert len({tuple(sorted(t.params.items())) for t in trials if tn.counted(t)}) == 6  # no point twice
 
 
@@ -372,7 +373,7 @@ def test_tune_real_tiny_runs(env: Path, tmp_path_factory: pytest.TempPathFactory
     assert_states_match(trials, runs)
     for t in trials:
         if t.state == TrialState.COMPLETE:
-            [run] = [r for r in runs if r.tags[tn.TAG_TRIAL] == str(t.number)]
+            [run] = [r for r in runs if r.tags[T.TRIAL] == str(t.number)]
             # the objective is the best epoch's validation value (the best checkpoint's)
             history = [v for _, v in tracking.metric_history(run.run_id, "val/recall@1")]
             assert max(history) == pytest.approx(t.values[0])

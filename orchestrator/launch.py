@@ -1,0 +1,274 @@
+"""Launching a study: plan -> queue -> workers -> report, under one parent MLflow run.
+
+The only module that depends on the queue, the report and the tracking store together; the
+study modules below it are pure, the CLI above it only parses and renders.
+"""
+
+from __future__ import annotations
+
+import logging
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from optuna.trial import TrialState
+
+from orchestrator import queue as q
+from orchestrator import tags as T
+from orchestrator import tracking
+from orchestrator import workers as w
+from orchestrator.storage import default_journal_path, open_storage
+from orchestrator.study import PlanEntry, RunRecord, Study, make_plan
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class WorkerView:
+    device: str
+    row: str = ""
+    seed: int = 0
+    config_hash: str = ""
+    epoch: int = 0
+    epochs: int = 0
+    started: float = 0.0
+    state: str = "starting"  # starting | running | idle | exited
+
+
+@dataclass
+class Snapshot:
+    """What the live view shows: study counts and each local worker's current run."""
+
+    study: str
+    total: int
+    done: int = 0
+    running: int = 0
+    pending: int = 0
+    failed: int = 0
+    workers: dict[int, WorkerView] = field(default_factory=dict)
+    started: float = 0.0
+    last_events: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class LaunchResult:
+    study: str
+    total: int  # unique runs in the study
+    finished: int  # FINISHED in MLflow after this launch
+    executed: int  # runs this launch executed to the end (FINISHED or FAILED)
+    failed: tuple[tuple[str, int, str, str], ...]  # (row, seed, config_hash, reason) of unfinished runs
+    wall_s: float
+    runs_s: float  # the runs' own time (sum of RunOutcome.duration_s)
+    parent_run_id: str | None
+    workers: int
+
+    @property
+    def complete(self) -> bool:
+        return self.finished == self.total
+
+    @property
+    def overhead_per_run_s(self) -> float | None:
+        """(wall time x workers - runs' own time) / runs executed: what orchestration costs per run."""
+        if not self.executed:
+            return None
+        return (self.wall_s * self.workers - self.runs_s) / self.executed
+
+
+def finished_hashes(study: Study) -> set[str]:
+    return {r.tags.get(T.CONFIG_HASH, "") for r in tracking.find_runs(experiment=study.name)
+            if r.status == "FINISHED"}
+
+
+def run_records(study: Study) -> list[RunRecord]:
+    """The tracking store's child runs of the study (oldest first) as RunRecords."""
+    out = []
+    for r in tracking.find_runs(experiment=study.name):
+        h = r.tags.get(T.CONFIG_HASH)
+        if not h or r.tags.get(T.KIND) == T.LAUNCH_KIND:
+            continue
+        duration = r.end_s - r.start_s if r.status == "FINISHED" and r.end_s and r.start_s else None
+        out.append(RunRecord(run_id=r.run_id, config_hash=h, status=r.status, duration_s=duration,
+                             metrics=r.metrics, tags=r.tags))
+    return out
+
+
+def plan_study(study: Study, *, storage: str | None = None, queue_dir: Path | None = None) -> list[PlanEntry]:
+    """The plan, with MLflow's view corrected by the queue's: a RUNNING MLflow run whose worker is
+    gone (kill -9) is pending (it resumes from its checkpoint on the next `study run`)."""
+    plan = make_plan(study, records=run_records(study))
+    live = _live_hashes(study, storage=storage, queue_dir=queue_dir)
+    if live is None:
+        return plan
+    return [PlanEntry(run=e.run, state="pending", also_rows=e.also_rows, duration_s=e.duration_s,
+                      estimated=e.estimated, run_id=e.run_id)
+            if e.state == "running" and e.run.config_hash not in live else e for e in plan]
+
+
+def _live_hashes(study: Study, *, storage: str | None, queue_dir: Path | None) -> set[str] | None:
+    if storage is None and not default_journal_path(study.name, root=queue_dir).exists():
+        return None  # never queued here: nothing to correct (and plan creates no files)
+    queue = q.Queue(open_storage(storage, study=study.name, queue_dir=queue_dir), study=study.name)
+    return {t.user_attrs.get(q.A_HASH, "") for t in queue.trials(states=(TrialState.RUNNING,))
+            if not queue.is_stale(t)}
+
+
+def run_study(
+    study: Study,
+    *,
+    workers: int | None = None,
+    devices: str | None = None,
+    storage: str | None = None,
+    queue_dir: Path | None = None,
+    checkpoints: Path | None = None,
+    run_fn: str | None = None,
+    on_update: Any = None,
+    poll_s: float = 0.5,
+    grace_s: int | None = None,
+    launch: Literal["run", "work"] = "run",
+    log_report: bool = True,
+) -> LaunchResult:
+    """Run what is missing: sync the queue, start one worker per device slot, watch, report.
+
+    `launch="run"` re-queues runs that failed before (retry); `"work"` joins an existing queue
+    and only adds what nobody queued. A parent MLflow run records the launch (study file as
+    artifact, the report table as Markdown and CSV); none is made when nothing is left to run.
+    """
+    t0 = time.time()
+    slots = w.parse_devices(devices, workers=workers)
+    qs = open_storage(storage, study=study.name, queue_dir=queue_dir, **({"grace_s": grace_s} if grace_s else {}))
+    queue = q.Queue(qs, study=study.name)
+    done_before = finished_hashes(study)
+    runs = study.unique_runs()
+    todo = [r for r in runs if r.config_hash not in done_before]
+    if not todo:
+        return LaunchResult(study=study.name, total=len(runs), finished=len(runs), executed=0, failed=(),
+                            wall_s=time.time() - t0, runs_s=0.0, parent_run_id=None, workers=len(slots))
+
+    parent = tracking.start_run(experiment=study.name, run_name=f"{launch} {time.strftime('%Y-%m-%d %H:%M:%S')}",
+                                tags={T.KIND: T.LAUNCH_KIND, T.STUDY: study.name, T.HOST: platform.node(),
+                                      T.STORAGE: qs.kind, T.WORKERS: str(len(slots))},
+                                description=tracking.study_description(study.spec.description, path=study.path))
+    parent.log_artifact(study.path)
+    parent.log_params({"study.runs": len(runs), "study.todo": len(todo), "study.workers": len(slots),
+                       "study.devices": ",".join(slots)})
+    queue.sync(todo, finished=done_before, retry_failed=launch == "run")
+
+    threads = w.cpu_threads(len(slots))
+    specs = [q.StudyWorkerSpec(index=i, device=d, threads=threads, study=study.name, storage_url=storage,
+                               queue_dir=str(queue_dir) if queue_dir else None, experiment=study.name,
+                               parent_run_id=parent.run_id, checkpoints=str(checkpoints or w.CHECKPOINTS),
+                               run_fn=run_fn or w.DEFAULT_RUN_FN, tracking_uri=tracking.tracking_uri(),
+                               grace_s=grace_s)
+             for i, d in enumerate(slots)]
+    snap = Snapshot(study=study.name, total=len(runs), started=t0,
+                    workers={s.index: WorkerView(device=s.device) for s in specs})
+    events = w.event_queue()
+    procs = q.start_workers(specs, events=events)
+    progress = {"runs_s": 0.0, "executed": 0, "last_count": 0.0}
+
+    def tick(alive: list[bool]) -> None:
+        while True:
+            try:
+                ev = events.get_nowait()
+            except Exception:  # queue.Empty; the exact class lives in the stdlib `queue` module
+                break
+            progress["runs_s"], progress["executed"] = _apply_event(
+                snap, ev, runs_s=progress["runs_s"], executed=int(progress["executed"]))
+        for i, (p, up) in enumerate(zip(procs, alive, strict=True)):
+            if not up and snap.workers[i].state != "exited":
+                snap.workers[i].state = "exited"
+                if p.exitcode not in (0, None):
+                    snap.last_events.append(f"worker {i} died (exit code {p.exitcode}); its run is re-queued")
+        if time.time() - progress["last_count"] > 1.0 or not any(alive):
+            snap.__dict__.update(queue.counts(finished_hashes=done_before))
+            progress["last_count"] = time.time()
+        if on_update is not None:
+            on_update(snap)
+
+    try:
+        w.supervise(procs, tick=tick, poll_s=poll_s)
+    except KeyboardInterrupt:
+        parent.terminate(status="KILLED", error="interrupted")
+        raise
+    finally:
+        events.close()
+
+    runs_s, executed = progress["runs_s"], int(progress["executed"])
+    done_after = finished_hashes(study)
+    trials = {t.user_attrs.get(q.A_HASH): t for t in queue.trials()}
+    failed = tuple((r.row, r.seed, r.config_hash, _reason(trials.get(r.config_hash)))
+                   for r in runs if r.config_hash not in done_after)
+    result = LaunchResult(study=study.name, total=len(runs), finished=sum(r.config_hash in done_after for r in runs),
+                          executed=executed, failed=failed, wall_s=time.time() - t0, runs_s=runs_s,
+                          parent_run_id=parent.run_id, workers=len(slots))
+    metrics = {T.STUDY_WALL: result.wall_s, T.STUDY_RUNS_TIME: runs_s, T.STUDY_EXECUTED: float(executed),
+               T.STUDY_FINISHED: float(result.finished), T.STUDY_TOTAL: float(result.total)}
+    if result.overhead_per_run_s is not None:
+        metrics[T.STUDY_OVERHEAD] = result.overhead_per_run_s
+    parent.log_metrics(metrics, step=0)
+    if log_report:
+        _log_report(study, parent)
+    parent.terminate(status="FINISHED" if result.complete else "FAILED",
+                     error=None if result.complete else f"{len(failed)} of {len(runs)} runs not finished")
+    return result
+
+
+def _reason(trial: Any) -> str:
+    """Why a run is not finished, from its latest queue trial."""
+    if trial is None:
+        return "not run"
+    if trial.state == TrialState.RUNNING:
+        return "interrupted (its worker is gone; resumes from its checkpoint next time)"
+    if trial.state == TrialState.WAITING:
+        return "not run (still queued)"
+    return str(trial.user_attrs.get(q.A_ERROR) or trial.user_attrs.get(q.A_OUTCOME) or "not run")
+
+
+def _apply_event(snap: Snapshot, ev: Any, *, runs_s: float, executed: int) -> tuple[float, int]:
+    w = snap.workers.setdefault(ev.worker, WorkerView(device="?"))
+    if ev.kind == "start":
+        w.row, w.seed, w.config_hash, w.epoch, w.epochs = ev.row, ev.seed, ev.config_hash, 0, ev.epochs
+        w.started, w.state = ev.time, "running"
+    elif ev.kind == "epoch":
+        w.epoch = ev.epoch
+    elif ev.kind == "end":
+        w.state = "idle"
+        snap.last_events.append(f"{ev.row} seed {ev.seed} ({ev.config_hash}): {ev.status}"
+                                + (f" - {ev.error.splitlines()[0]}" if ev.error else ""))
+        if ev.status in ("FINISHED", "FAILED"):
+            runs_s += ev.duration_s
+            executed += 1
+    elif ev.kind == "exit":
+        w.state = "exited"
+    del snap.last_events[:-5]
+    return runs_s, executed
+
+
+def _log_report(study: Study, parent: Any) -> None:
+    """The study's table on the parent run, as Markdown and CSV (best effort: a report bug must not
+    hide the runs' results)."""
+    try:
+        from orchestrator import report
+
+        results = report.load_results(study)
+        table = report.compute_report(study, results=results, params=report.row_parameters(study))
+        parent.log_text(report.render(table, fmt="md"), artifact_file="report.md")
+        tracking.log_file_text(parent, text=report.render(table, fmt="csv"), name="report.csv")
+    except Exception:
+        log.exception("could not build the report for the parent run")
+        return
+    try:  # the per-study plots: metrics per row with intervals, Recall@N of every row
+        from orchestrator import diagnostics
+
+        values, low, high, curves = report.study_plot_inputs(table, results=results)
+        with tempfile.TemporaryDirectory() as tmp:
+            written = diagnostics.write_study_plots(
+                out_dir=Path(tmp), rows=[r.name for r in table.rows], metrics=list(table.metrics),
+                values=values, low=low, high=high, curves=curves, baseline=table.baseline, study=study.name)
+            for path in written.values():
+                parent.log_artifact(path, artifact_path="plots")
+    except Exception:
+        log.exception("could not draw the study plots for the parent run")

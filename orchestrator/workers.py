@@ -1,0 +1,313 @@
+"""The one worker machinery, shared by the study queue (orchestrator.queue) and the tuner (orchestrator.tune).
+
+A worker is a process that takes Optuna trials from a storage and executes a run for each. What
+both kinds have in common lives here, once, with one set of constants:
+
+- Leases. A worker that takes a trial writes {heartbeat, host, worker, pid} as trial user attrs
+  (pid last: its presence is what makes other processes judge the lease) and refreshes the
+  heartbeat from a thread while the run executes. PostgreSQL storages also get Optuna's native
+  heartbeat, which `fail_stale_trials` reads.
+- The stale sweep. A RUNNING trial is stale when its pid is gone (same host: detected at once,
+  e.g. after kill -9) or its heartbeat is older than the grace period (another host). Stale
+  trials are failed with outcome `released`; the caller puts a copy of each back in its own way.
+- Processes. Workers start with the spawn method (fork would copy open storage connections and
+  torch's thread pool) and bind their device, thread counts (OMP / MKL / torch) and tracking
+  URI before anything imports torch; Ctrl-C and the launcher's SIGTERM become one
+  KeyboardInterrupt, so the run in progress is marked as interrupted, not left RUNNING.
+- Supervision. The launcher polls its workers, and on Ctrl-C terminates and joins them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import logging
+import multiprocessing as mp
+import os
+import platform
+import signal
+import sys
+import threading
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from optuna.exceptions import UpdateFinishedTrialError
+from optuna.trial import FrozenTrial, TrialState
+
+log = logging.getLogger(__name__)
+
+# A worker records a heartbeat every HEARTBEAT_S; a trial silent for GRACE_S is stale. The grace
+# is generous because a false "stale" would let a second worker start the same run.
+HEARTBEAT_S = 10
+GRACE_S = 60
+POLL_S = 1.0  # how often an idle worker looks for work again
+JOIN_S = 30  # how long a launcher waits for an interrupted worker to mark its run and exit
+DEFAULT_RUN_FN = "orchestrator.runner:execute_run"
+CHECKPOINTS = Path("mlruns") / "checkpoints"
+
+# Lease user attrs (the same on queue and tuning trials) and the outcome of a released trial.
+A_HOST, A_PID, A_WORKER, A_BEAT, A_OUTCOME = "host", "pid", "worker", "heartbeat", "outcome"
+RELEASED = "released"
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorkerSpec:
+    """What every worker process needs (picklable: workers start with the spawn method)."""
+
+    index: int
+    device: str  # "cpu" or a CUDA device index
+    threads: int  # intra-op threads (torch, OMP, MKL)
+    storage_url: str | None
+    queue_dir: str | None
+    parent_run_id: str | None
+    checkpoints: str
+    run_fn: str = DEFAULT_RUN_FN  # "module:function" with runner.execute_run's signature
+    tracking_uri: str | None = None
+    poll_s: float = POLL_S
+    heartbeat_s: float = HEARTBEAT_S
+    grace_s: int | None = None
+
+    def storage_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of storage.open_storage for this worker."""
+        out: dict[str, Any] = {"queue_dir": Path(self.queue_dir) if self.queue_dir else None}
+        if self.grace_s is not None:
+            out["grace_s"] = self.grace_s
+        return out
+
+
+def worker_name(index: int, *, host: str | None = None) -> str:
+    return f"{host or platform.node()}:{os.getpid()}/w{index}"
+
+
+# ---------------------------------------------------------------------------- leases
+def lease(storage: Any, trial_id: int, *, worker: str, host: str, native: bool) -> None:
+    """Mark a trial this process has just taken as ours (see the module docstring)."""
+    # pid last: its presence is what makes other processes judge the lease
+    for key, value in ((A_BEAT, time.time()), (A_HOST, host), (A_WORKER, worker), (A_PID, os.getpid())):
+        storage.set_trial_user_attr(trial_id, key, value)
+    if native:
+        storage.record_heartbeat(trial_id)  # RDB: Optuna's own heartbeat (a journal has none)
+
+
+def beat(storage: Any, trial_id: int, *, native: bool) -> None:
+    storage.set_trial_user_attr(trial_id, A_BEAT, time.time())
+    if native:
+        storage.record_heartbeat(trial_id)  # Optuna's own (RDB): fail_stale_trials reads it
+
+
+@contextlib.contextmanager
+def heartbeat(storage: Any, trial_id: int, *, every: float, native: bool) -> Iterator[None]:
+    """Keep the lease of `trial_id` alive from a thread while the block runs."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.wait(every):
+            try:
+                beat(storage, trial_id, native=native)
+            except UpdateFinishedTrialError:
+                return  # released as stale by someone else: nothing left to keep alive
+            except Exception:  # a storage hiccup must not kill the run; the next beat retries
+                log.debug("heartbeat failed", exc_info=True)
+
+    thread = threading.Thread(target=loop, daemon=True, name=f"heartbeat-{trial_id}")
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
+def is_stale(t: FrozenTrial, *, host: str, grace_s: float, now: float | None = None) -> bool:
+    """A RUNNING trial whose worker is gone (pid dead on this host) or silent past the grace period."""
+    if t.state != TrialState.RUNNING:
+        return False
+    attrs = t.user_attrs
+    now = time.time() if now is None else now
+    if A_PID not in attrs:
+        # popped but not yet leased (a worker between its pop and its first attr write)
+        started = t.datetime_start.timestamp() if t.datetime_start else now
+        return now - started > grace_s
+    if attrs.get(A_HOST) == host:
+        return not pid_alive(int(attrs[A_PID]))
+    return now - float(attrs.get(A_BEAT, 0.0)) > grace_s
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # exists, belongs to someone else
+    try:  # a killed child that its parent has not reaped yet is a zombie: gone for our purpose
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def release_stale(study: Any, *, host: str, grace_s: float) -> list[FrozenTrial]:
+    """The stale sweep: fail every RUNNING trial whose worker is gone, with outcome `released`.
+
+    Returns the trials this process released (another process may release some first); putting
+    a copy back is the caller's business (the queue re-enqueues the run, the tuner the parameters).
+    """
+    fail_stale_native(study)  # PostgreSQL heartbeat (its callback re-enqueues a copy)
+    storage = study._storage
+    released = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if not is_stale(t, host=host, grace_s=grace_s):
+            continue
+        try:
+            storage.set_trial_user_attr(t._trial_id, A_OUTCOME, RELEASED)
+            if not storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL):
+                continue
+        except UpdateFinishedTrialError:
+            continue  # its worker finished it, or another process released it first
+        log.debug("%s trial %d: worker %s is gone; released", study.study_name, t.number,
+                  t.user_attrs.get(A_WORKER, "?"))
+        released.append(t)
+    return released
+
+
+def fail_stale_native(study: Any) -> None:
+    """Optuna's own heartbeat check (RDB storages; a no-op for journal files)."""
+    from optuna.storages import fail_stale_trials
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # fail_stale_trials is marked experimental
+        fail_stale_trials(study)
+
+
+def set_attrs(storage: Any, trial_id: int, attrs: dict[str, Any]) -> None:
+    """Write the non-None attrs (long strings clipped: storages limit attr size)."""
+    for key, value in attrs.items():
+        if value is not None:
+            storage.set_trial_user_attr(trial_id, key, value[:2000] if isinstance(value, str) else value)
+
+
+# ---------------------------------------------------------------------------- the worker process
+def prepare_process(spec: WorkerSpec) -> Callable[..., Any]:
+    """First thing in a worker process: device, threads, tracking store, signals, logging; returns
+    the run function (imported after the environment is set, so torch reads the thread counts)."""
+    os.environ["CUDA_VISIBLE_DEVICES"] = "" if spec.device == "cpu" else spec.device
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(spec.threads)
+    if spec.tracking_uri:
+        os.environ["MLFLOW_TRACKING_URI"] = spec.tracking_uri
+    # Ctrl-C reaches every process of the terminal's group; SIGTERM (from the launcher) acts the same.
+    signal.signal(signal.SIGTERM, raise_interrupt)
+    signal.signal(signal.SIGINT, raise_interrupt)
+    from orchestrator.log import setup_logging
+
+    setup_logging(quiet=True)  # a worker's warnings (released runs, failures) reach the terminal
+    run_fn = load_run_fn(spec.run_fn)
+    if "torch" in sys.modules:  # the run function uses torch: it read OMP_NUM_THREADS, make sure anyway
+        sys.modules["torch"].set_num_threads(spec.threads)
+    return run_fn
+
+
+def load_run_fn(spec: str) -> Callable[..., Any]:
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ValueError(f"run function must be 'module:function', got {spec=}")
+    return getattr(importlib.import_module(module), name)
+
+
+def raise_interrupt(signum: int, frame: Any) -> None:
+    # Once: Ctrl-C (SIGINT) and the launcher's SIGTERM both arrive, and a second interrupt must
+    # not cut short the first one's clean-up (marking the run KILLED and the trial interrupted).
+    # A Python no-op rather than SIG_IGN: a signal already pending when the handler changes would
+    # otherwise surface as "OSError: Signal 15 ignored due to race condition".
+    signal.signal(signal.SIGTERM, _ignore)
+    signal.signal(signal.SIGINT, _ignore)
+    raise KeyboardInterrupt
+
+
+def _ignore(signum: int, frame: Any) -> None:
+    return None
+
+
+# ---------------------------------------------------------------------------- the launcher side
+def parse_devices(devices: str | None, *, workers: int | None) -> list[str]:
+    """`cpu` / `0,1,...` / None (every GPU if any, else cpu) -> one device per worker."""
+    from orchestrator.errors import UserError
+
+    if devices is None or devices.strip() == "":
+        ngpu = _cuda_count()
+        base = [str(i) for i in range(ngpu)] if ngpu else ["cpu"]
+    elif devices.strip().lower() == "cpu":
+        base = ["cpu"]
+    else:
+        base = [d.strip() for d in devices.split(",") if d.strip()]
+        if not base or not all(d.isdigit() for d in base):
+            raise UserError(f"--devices {devices!r}: expected 'cpu' or GPU indices like 0,1")
+    n = workers if workers is not None else (len(base) if base != ["cpu"] else 1)
+    if n < 1:
+        raise UserError(f"--workers {workers}: need at least 1")
+    return [base[i % len(base)] for i in range(n)]
+
+
+def _cuda_count() -> int:
+    # Counting GPUs without importing torch in the launcher (so workers still choose their own device).
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return len([d for d in visible.split(",") if d.strip()])
+    try:
+        return len(list(Path("/proc/driver/nvidia/gpus").iterdir()))
+    except OSError:
+        return 0
+
+
+def cpu_threads(workers: int) -> int:
+    """The cores split between the workers (GPU workers still use CPU threads)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, workers))
+
+
+def spawn(target: Callable[..., Any], args: Sequence[tuple[Any, ...]], *, name: str) -> list[mp.process.BaseProcess]:
+    """One spawned process per argument tuple: `target(*args[i])`, named `<name>-<i>`."""
+    ctx = mp.get_context("spawn")  # fork would copy open storage connections and torch threads
+    procs = []
+    for i, a in enumerate(args):
+        p = ctx.Process(target=target, args=a, name=f"{name}-{i}", daemon=False)
+        p.start()
+        procs.append(p)
+    return procs
+
+
+def event_queue() -> Any:
+    """A queue the workers report progress on (WorkerEvent-like objects)."""
+    return mp.get_context("spawn").Queue()
+
+
+def supervise(procs: Sequence[mp.process.BaseProcess], *, tick: Callable[[list[bool]], None], poll_s: float) -> None:
+    """Call `tick(alive flags)` every `poll_s` until every worker has exited (polling also reaps
+    them: no zombies). On Ctrl-C: SIGTERM to the live workers (their run is marked interrupted),
+    wait for them, then re-raise."""
+    try:
+        while True:
+            alive = [p.is_alive() for p in procs]
+            tick(alive)
+            if not any(alive):
+                return
+            time.sleep(poll_s)
+    except KeyboardInterrupt:
+        stop(procs)
+        raise
+
+
+def stop(procs: Sequence[mp.process.BaseProcess], *, join_s: float = JOIN_S) -> None:
+    for p in procs:
+        if p.is_alive():
+            p.terminate()  # SIGTERM -> KeyboardInterrupt in the worker
+    for p in procs:
+        p.join(timeout=join_s)
