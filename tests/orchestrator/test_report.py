@@ -1,4 +1,4 @@
-"""The ablation table: aggregation, deltas, tests, flags and the four formats."""
+"""The ablation table: aggregation, deltas, tests, marks, metric names and the four formats (pure part)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from orchestrator import report as rp
-from orchestrator import stats
+from orchestrator import stats, tags
+from orchestrator.errors import UserError
+from orchestrator.evaluate import max_f1, pr_curve
 from orchestrator.study import Study, parse_study
 
 STUDY = {
@@ -31,6 +33,7 @@ STUDY = {
 }
 P_HIT = {"none": 0.4, "Attn": 0.4, "Attn+Euc": 0.8}  # Attn: no real difference
 Q = 200
+SEQUENCES = ("urban", "highway")
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +41,8 @@ def study() -> Study:
     return parse_study(STUDY, path=Path("studies/rep.yaml"))
 
 
-def _results(study: Study, *, drop: set[tuple[str, int]] = frozenset()) -> list[rp.RunResult]:
+def _results(study: Study, *, drop: set[tuple[str, int]] = frozenset(), run_tags: dict[str, str] | None = None,
+             epoch: int = 3) -> list[rp.RunResult]:
     out = []
     for run in study.runs:
         if (run.row, run.seed) in drop:
@@ -46,20 +50,28 @@ def _results(study: Study, *, drop: set[tuple[str, int]] = frozenset()) -> list[
         rng = np.random.default_rng(zlib.crc32(f"{run.row}/{run.seed}".encode()))
         rank = np.where(rng.random(Q) < P_HIT[run.row], 1, rng.integers(2, 40, Q))
         rank[:5] = 0  # queries without a positive: excluded
-        q = rp.QueryOutcomes(query=np.arange(Q), rank=rank, top1_similarity=rng.random(Q))
-        out.append(rp.RunResult(row=run.row, seed=run.seed, config_hash=run.config_hash, run_id=f"id-{run.row}",
-                                metrics={}, duration_s=10.0 + run.seed, queries=q))
+        q = rp.QueryOutcomes(query=np.arange(Q), rank=rank, top1_similarity=rng.random(Q),
+                             sequence=np.array([SEQUENCES[i % 2] for i in range(Q)]))
+        out.append(rp.RunResult(row=run.row, seed=run.seed, config_hash=run.config_hash,
+                                run_id=f"id-{run.row}-{run.seed}", metrics={"best_epoch": float(epoch)},
+                                duration_s=10.0 + run.seed, queries=q, tags=dict(run_tags or {})))
     return out
 
 
 @pytest.fixture(scope="module")
 def table(study: Study) -> rp.Report:
     return rp.compute_report(study, results=_results(study, drop={("Attn", 1), ("Attn", 2)}),
-                             params={"none": 1_000_000, "Attn": 1_000_000, "Attn+Euc": 1_000_000}, n_boot=300)
+                             params={"none": 1_000_000, "Attn": 1_000_000, "Attn+Euc": 1_000_000}, n_boot=200)
 
 
 def _row(table: rp.Report, name: str) -> rp.RowReport:
     return next(r for r in table.rows if r.name == name)
+
+
+def _samples(results: list[rp.RunResult], row: str, *, keep: np.ndarray | None = None) -> np.ndarray:
+    runs = sorted((r for r in results if r.row == row), key=lambda r: r.seed)
+    mask = keep if keep is not None else np.ones(Q, dtype=bool)
+    return np.stack([(r.queries.rank[mask] == 1).astype(float) for r in runs])
 
 
 def test_cells_are_mean_and_std_over_seeds_of_per_query_recall(study: Study, table: rp.Report) -> None:
@@ -68,9 +80,14 @@ def test_cells_are_mean_and_std_over_seeds_of_per_query_recall(study: Study, tab
     cell = _row(table, "Attn+Euc").cells["test/recall@1"]
     assert cell.n == 3 and cell.mean == pytest.approx(np.mean(per_seed))
     assert cell.std == pytest.approx(np.std(per_seed, ddof=1))
-    assert cell.ci[0] < cell.mean < cell.ci[1]
     base = _row(table, "none").cells["test/recall@1"]
     assert cell.delta == pytest.approx(cell.mean - base.mean) and base.delta is None
+
+
+def test_interval_is_the_seed_query_interval_on_the_shared_queries(study: Study, table: rp.Report) -> None:
+    keep = np.arange(Q) >= 5  # the queries with a positive
+    iv = stats.seed_query_interval(samples=_samples(_results(study), "Attn+Euc", keep=keep))
+    assert _row(table, "Attn+Euc").cells["test/recall@1"].ci == pytest.approx((iv.low, iv.high))
 
 
 def test_recall_at_5_counts_ranks_up_to_5(study: Study, table: rp.Report) -> None:
@@ -84,15 +101,20 @@ def test_best_is_the_highest_mean(table: rp.Report) -> None:
     assert r1["Attn+Euc"].best and not r1["none"].best and not r1["Attn"].best
 
 
-def test_rows_with_fewer_than_two_seeds_are_flagged(table: rp.Report) -> None:
+def test_rows_with_fewer_than_two_seeds_are_flagged_and_say_seed_variance_is_missing(table: rp.Report) -> None:
     assert _row(table, "Attn").flagged and _row(table, "Attn").seeds == 1
     assert not _row(table, "none").flagged
     assert math.isnan(_row(table, "Attn").cells["test/recall@1"].std)
+    assert any("seed variance is not accounted for" in n and "Attn" in n for n in table.notes)
 
 
-def test_significance_is_paired_and_holm_corrected(study: Study, table: rp.Report) -> None:
+def test_significance_is_the_seed_query_test_and_holm_corrected(study: Study, table: rp.Report) -> None:
     big, small = _row(table, "Attn+Euc"), _row(table, "Attn")
-    assert big.test == "paired-bootstrap" and big.p_value < 0.01
+    assert big.test == "seed-query-t" and big.p_value < 0.01
+    keep = np.arange(Q) >= 5
+    results = _results(study)
+    expected = stats.paired_test(base=_samples(results, "none", keep=keep), other=_samples(results, "Attn+Euc", keep=keep))
+    assert big.p_value == pytest.approx(expected.p_value)
     assert small.p_value is not None and small.p_value > 0.05  # same hit rate: noise only
     assert [big.p_adjusted, small.p_adjusted] == pytest.approx(stats.holm([big.p_value, small.p_value]))
     assert _row(table, "none").p_value is None
@@ -110,49 +132,153 @@ def test_one_seed_each_uses_mcnemar(study: Study) -> None:
     assert row.p_value == pytest.approx(stats.mcnemar_exact(a=a.rank[keep_q] == 1, b=b.rank[keep_q] == 1))
 
 
-def test_max_f1_per_run_matches_the_evaluation_protocol(study: Study, table: rp.Report) -> None:
-    from orchestrator.evaluate import max_f1, pr_curve
+def test_delta_and_p_are_on_the_first_metric(study: Study) -> None:
+    """With max F1 first, Delta and p are max F1's (not R@1's), computed from the same per-query columns."""
+    results = _results(study)
+    t = rp.compute_report(study, results=results, metrics=("test/max_f1", "test/recall@1"), n_boot=100)
+    assert t.compared_metric == "test/max_f1"
+    row = _row(t, "Attn+Euc")
+    assert row.cells["test/max_f1"].delta == pytest.approx(row.cells["test/max_f1"].mean
+                                                           - _row(t, "none").cells["test/max_f1"].mean)
+    r1 = rp.compute_report(study, results=results, metrics=("test/recall@1",), n_boot=100)
+    assert row.p_value != pytest.approx(_row(r1, "Attn+Euc").p_value)
+    assert "ΔR@1" not in rp.render(t, fmt="md") and "Δmax F1" in rp.render(t, fmt="md")
 
-    r = next(x for x in _results(study) if x.row == "none" and x.seed == 0)
-    q = r.queries
-    expected = max_f1(pr_curve(top1_similarity=q.top1_similarity, top1_is_positive=q.rank == 1,
-                               has_positive=q.rank > 0))[0]
-    assert rp.run_value(r, "test/max_f1") == pytest.approx(expected)
+
+def test_max_f1_per_run_follows_the_runs_definition(study: Study) -> None:
+    retrieval = next(x for x in _results(study) if x.row == "none" and x.seed == 0)
+    paper = next(x for x in _results(study, run_tags={tags.MAX_F1_DEFINITION: "paper"}) if x.row == "none"
+                 and x.seed == 0)
+    q = retrieval.queries
+    assert rp.run_value(retrieval, "test/max_f1") == pytest.approx(max_f1(pr_curve(
+        top1_similarity=q.top1_similarity, top1_is_positive=q.rank == 1, has_positive=q.rank > 0))[0])
+    assert rp.run_value(paper, "test/max_f1") == pytest.approx(max_f1(pr_curve(
+        top1_similarity=q.top1_similarity, top1_is_positive=q.rank == 1, has_positive=q.rank == 1))[0])
+    assert rp.run_value(paper, "test/max_f1") != pytest.approx(rp.run_value(retrieval, "test/max_f1"))
 
 
-def test_markdown_has_switch_checks_bold_best_flags_and_references(table: rp.Report) -> None:
+def test_the_report_says_which_max_f1_definition(study: Study) -> None:
+    paper = rp.compute_report(study, results=_results(study, run_tags={tags.MAX_F1_DEFINITION: "paper"}), n_boot=50)
+    assert paper.f1_definition == "paper" and any(n.startswith("max F1: the paper's definition") for n in paper.notes)
+    old = rp.compute_report(study, results=_results(study), n_boot=50)
+    assert any("place-recognition definition" in n for n in old.notes)
+
+
+@pytest.mark.parametrize("spelling", ["recall@1", "recall_at_1", "test/recall_at_1", "test/recall@1"])
+def test_every_spelling_of_a_metric_is_the_same_column(study: Study, spelling: str) -> None:
+    t = rp.compute_report(study, results=_results(study), metrics=(spelling,), n_boot=50)
+    assert t.metrics == ("test/recall@1",) and _row(t, "none").cells["test/recall@1"].n == 3
+
+
+def test_val_means_the_selected_checkpoint_not_the_last_epoch(study: Study) -> None:
+    results = [rp.RunResult(row=r.row, seed=r.seed, config_hash=r.config_hash, run_id="x", duration_s=None,
+                            queries=None, metrics={"val/recall@1": 0.1, "best/val/recall@1": 0.3 + 0.1 * r.seed})
+               for r in study.runs]
+    t = rp.compute_report(study, results=results, metrics=("best/val/recall_at_1",), n_boot=50)
+    assert t.metrics == ("val/recall@1",) and _row(t, "none").cells["val/recall@1"].mean == pytest.approx(0.4)
+
+
+def test_an_unknown_metric_is_a_user_error_listing_the_known_ones(study: Study) -> None:
+    with pytest.raises(UserError, match=r"did you mean 'test/recall@1'.*known: .*test/max_f1") as err:
+        rp.compute_report(study, results=_results(study), metrics=("test/recal@1",))
+    assert "\n" not in str(err.value)
+    with pytest.raises(UserError, match="known"):
+        rp.compute_report(study, results=_results(study), metrics=("test/ap",))  # not logged, not per-query
+
+
+def test_selected_epochs_are_shown_and_the_untrained_checkpoint_is_marked(study: Study) -> None:
+    t = rp.compute_report(study, results=_results(study, epoch=0), n_boot=50)
+    row = _row(t, "none")
+    assert row.epochs == (0, 0, 0) and rp.MARKS["U"] and "U" in row.marks
+    md = rp.render(t, fmt="md")
+    assert "| epoch |" in md.replace("| epoch | R@1", "| epoch |") and "0,0,0" in md and "U = " in md
+    trained = rp.compute_report(study, results=_results(study, epoch=4), n_boot=50)
+    assert "U" not in _row(trained, "none").marks and _row(trained, "none").epochs == (4, 4, 4)
+
+
+def test_rows_compared_with_the_paper_without_pretrained_weights_are_marked(study: Study) -> None:
+    t = rp.compute_report(study, results=_results(study, run_tags={tags.PRETRAINED: "none"}), n_boot=50)
+    assert "P" in _row(t, "none").marks  # has paper values
+    assert "P" not in _row(t, "Attn").marks  # no paper values to compare with
+
+
+def test_rows_whose_seeds_ran_under_different_threads_are_marked(study: Study) -> None:
+    results = _results(study)
+    mixed = [rp.RunResult(**{**r.__dict__, "tags": {tags.TORCH_THREADS: str(1 + (r.seed == 2 and r.row == "Attn"))}})
+             for r in results]
+    t = rp.compute_report(study, results=mixed, n_boot=50)
+    assert "N" in _row(t, "Attn").marks and "N" not in _row(t, "none").marks
+    assert any(n.startswith("N = ") for n in t.notes)
+
+
+def test_sequence_reports_split_the_queries_by_test_sequence(study: Study) -> None:
+    results = [rp.RunResult(**{**r.__dict__, "metrics": {**r.metrics, "test/urban/recall@1": 0.5,
+                                                          "test/highway/recall@1": 0.5}})
+               for r in _results(study)]
+    reports = rp.sequence_reports(study, results=results, metrics=("test/recall@1", "val/recall@1"), n_boot=50)
+    assert [r.scope for r in reports] == ["test sequence highway", "test sequence urban"]
+    urban = reports[1]
+    assert urban.metrics == ("test/urban/recall@1",)
+    r = next(x for x in results if x.row == "none" and x.seed == 0)
+    keep = (r.queries.sequence == "urban") & (r.queries.rank > 0)
+    assert rp.run_value(r, "test/urban/recall@1") == pytest.approx(np.mean(r.queries.rank[keep] == 1))
+    cell = _row(urban, "none").cells["test/urban/recall@1"]
+    assert math.isfinite(cell.ci[0]) and _row(urban, "Attn+Euc").p_value is not None
+    text = rp.render_many(reports, fmt="csv")
+    rows = list(csv.DictReader(io.StringIO(text)))
+    assert {r["scope"] for r in rows} == {"test sequence highway", "test sequence urban"} and "recall@1_mean" in rows[0]
+
+
+def test_sequence_reports_without_per_sequence_metrics_are_a_user_error(study: Study) -> None:
+    plain = [rp.RunResult(**{**r.__dict__, "queries": None}) for r in _results(study)]
+    with pytest.raises(UserError, match="per-sequence"):
+        rp.sequence_reports(study, results=plain)
+
+
+def test_markdown_has_switch_checks_bold_best_flags_references_and_run_ids(table: rp.Report) -> None:
     md = rp.render(table, fmt="md")
     lines = [line for line in md.splitlines() if line.startswith("| ")]
     head, rows = lines[0], {line.split("|")[1].strip(): line for line in lines[1:]}
-    assert "Attn" in head and "Euc" in head and "paper R@1" in head and "p (Holm)" in head
+    assert "Attn" in head and "Euc" in head and "paper R@1" in head and "p (Holm)" in head and "ΔR@1" in head
     assert "✓" in rows["Attn+Euc"] and "✓" not in rows["none (baseline)"]
     assert "**" in rows["Attn+Euc"] and "Attn †" in rows
     assert "64.16" in rows["none (baseline)"]
     assert "1.00 M" in rows["none (baseline)"]
+    runs = md.split("Runs (MLflow run ids):", 1)[1]
+    assert "- Attn+Euc: id-Attn+Euc-0 (seed 0, epoch 3), id-Attn+Euc-1 (seed 1, epoch 3)" in runs
 
 
-def test_latex_escapes_and_bolds(table: rp.Report) -> None:
+def test_latex_escapes_bolds_and_lists_run_ids(table: rp.Report) -> None:
     tex = rp.render(table, fmt="latex")
     assert "\\begin{tabular}" in tex and "\\textbf{" in tex and "\\checkmark" in tex
     assert "$\\pm$" in tex and "±" not in tex
+    assert "MLflow runs: " in tex and "id-none-2 (seed 2, epoch 3)" in tex
 
 
-def test_csv_holds_raw_numbers(table: rp.Report) -> None:
+def test_csv_holds_raw_numbers_and_run_ids(table: rp.Report) -> None:
     rows = list(csv.DictReader(io.StringIO(rp.render(table, fmt="csv"))))
     by = {r["row"]: r for r in rows}
     cell = _row(table, "Attn+Euc").cells["test/recall@1"]
     assert float(by["Attn+Euc"]["test/recall@1_mean"]) == pytest.approx(cell.mean)
     assert by["Attn+Euc"]["Attn"] == "1" and by["none"]["Attn"] == "0" and by["none"]["baseline"] == "1"
     assert float(by["none"]["paper_recall@1"]) == 64.16 and by["Attn"]["paper_recall@1"] == ""
+    assert by["none"]["run_ids"].split() == ["id-none-0", "id-none-1", "id-none-2"]
+    assert by["Attn"]["run_ids"] == "id-Attn-0" and by["none"]["selected_epochs"] == "3 3 3"
+    assert by["none"]["compared_metric"] == "test/recall@1"
 
 
-def test_rich_table_renders(table: rp.Report) -> None:
+def test_rich_table_renders_without_cutting_p_values(table: rp.Report) -> None:
     from rich.console import Console
 
-    console = Console(width=250, record=True)
+    console = Console(width=120, record=True)
     console.print(rp.render(table, fmt="rich"))
     text = console.export_text()
-    assert "Attn+Euc" in text and "†" in text
+    assert "Attn+Euc" in text and "†" in text and "<0.001*" in text and "…" not in text
+    words = set(text.split())
+    row = _row(table, "Attn+Euc")
+    ci = row.cells["test/recall@1"].ci
+    # every number whole (wrapped at spaces only, never folded inside a number)
+    assert {f"[{ci[0] * 100:.1f},", f"{ci[1] * 100:.1f}]", f"{row.cells['test/recall@1'].mean * 100:.1f}"} <= words
 
 
 def test_unknown_format_is_rejected(table: rp.Report) -> None:
@@ -162,9 +288,10 @@ def test_unknown_format_is_rejected(table: rp.Report) -> None:
 
 def test_missing_per_query_outcomes_fall_back_to_logged_metrics(study: Study) -> None:
     res = [rp.RunResult(row=r.row, seed=r.seed, config_hash=r.config_hash, run_id="x",
-                        metrics={"test/recall_at_1": 0.5 + 0.1 * r.seed}, duration_s=None, queries=None)
+                        metrics={"test/recall@1": 0.5 + 0.1 * r.seed}, duration_s=None, queries=None)
            for r in study.runs]
     t = rp.compute_report(study, results=res, n_boot=50)
     cell = _row(t, "none").cells["test/recall@1"]
     assert cell.mean == pytest.approx(0.6) and math.isnan(cell.ci[0])
     assert _row(t, "Attn").p_value is None  # no per-query outcomes, no paired test
+    assert any("no paired test" in n for n in t.notes)

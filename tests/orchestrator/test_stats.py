@@ -1,4 +1,4 @@
-"""orchestrator.stats against hand computations and scipy."""
+"""orchestrator.stats against hand computations, scipy and a simulation of seeds x queries."""
 
 from __future__ import annotations
 
@@ -54,38 +54,126 @@ def test_holm_leaves_nan_out_of_the_family() -> None:
     assert math.isnan(out[1]) and out[0] == pytest.approx(0.04) and out[2] == pytest.approx(0.04)
 
 
-def test_paired_bootstrap_detects_a_real_difference_and_not_noise() -> None:
-    rng = np.random.default_rng(1)
-    a = (rng.random(400) < 0.5).astype(float)
-    better = np.where(rng.random(400) < 0.3, 1.0, a)  # b fixes 30% of the queries, breaks none
-    assert stats.paired_bootstrap_p(a=a, b=better, n_boot=2000) < 0.01
-    noise = np.where(rng.random(400) < 0.05, 1 - a, a)  # flips 5% in both directions
-    assert stats.paired_bootstrap_p(a=a, b=noise, n_boot=2000) > 0.05
-    assert stats.paired_bootstrap_p(a=a, b=a.copy()) == 1.0
-
-
-def test_bootstrap_interval_covers_the_mean_and_narrows_with_more_queries() -> None:
+def test_mean_interval_one_seed_is_the_normal_interval_of_a_proportion() -> None:
     rng = np.random.default_rng(0)
-    small = (rng.random(50) < 0.6).astype(float)
     big = (rng.random(2000) < 0.6).astype(float)
-    lo_s, hi_s = stats.bootstrap_interval(samples=[small], n_boot=1000)
-    lo_b, hi_b = stats.bootstrap_interval(samples=[big], n_boot=1000)
-    assert lo_s <= small.mean() <= hi_s and lo_b <= big.mean() <= hi_b
-    assert hi_b - lo_b < (hi_s - lo_s) / 3
-    # the normal approximation of a proportion's interval is close for 2000 queries
-    se = math.sqrt(big.mean() * (1 - big.mean()) / big.size)
-    assert hi_b - lo_b == pytest.approx(2 * 1.96 * se, rel=0.15)
+    iv = stats.seed_query_interval(samples=big[None])
+    se = math.sqrt(big.var(ddof=1) / big.size)
+    assert iv.value == pytest.approx(big.mean()) and not iv.seed_variance
+    assert (iv.low, iv.high) == pytest.approx((big.mean() - 1.96 * se, big.mean() + 1.96 * se), rel=1e-3)
 
 
-def test_bootstrap_over_seeds_widens_when_seeds_disagree() -> None:
+def test_bootstrap_moments_match_the_closed_form_of_the_mean() -> None:
+    rng = np.random.default_rng(1)
+    x = (rng.random((3, 400)) < rng.uniform(0.2, 0.8, 400)).astype(float)
+    closed = stats.mean_moments([x])
+    boot = stats.bootstrap_moments([x], statistic=lambda a: float(a.mean()), n_boot=3000, seed=0)
+    assert boot.seed_values[0] == pytest.approx(closed.seed_values[0])
+    assert boot.query_var[0] == pytest.approx(closed.query_var[0], rel=0.1)
+    assert boot.seed_query_var[0] == pytest.approx(closed.seed_query_var[0], rel=0.1)
+    iv_closed = stats.seed_query_interval(samples=x)
+    iv_boot = stats.seed_query_interval(samples=x, statistic=lambda a: float(a.mean()), n_boot=3000)
+    assert iv_boot.high - iv_boot.low == pytest.approx(iv_closed.high - iv_closed.low, rel=0.1)
+
+
+def test_identical_seeds_do_not_shrink_the_interval() -> None:
+    """The old two-stage bootstrap resampled queries per seed: k copies of one seed narrowed it by 1/sqrt(k)."""
+    rng = np.random.default_rng(2)
+    one = (rng.random(300) < 0.5).astype(float)
+    single = stats.seed_query_interval(samples=one[None])
+    copies = stats.seed_query_interval(samples=np.stack([one] * 4))
+    assert copies.high - copies.low >= 0.95 * (single.high - single.low)
+
+
+def test_seeds_that_disagree_widen_the_interval() -> None:
     rng = np.random.default_rng(0)
-    same = [(rng.random(300) < 0.6).astype(float) for _ in range(3)]
-    spread = [(rng.random(300) < p).astype(float) for p in (0.4, 0.6, 0.8)]
-    w_same = np.diff(stats.bootstrap_interval(samples=same, n_boot=1000))[0]
-    w_spread = np.diff(stats.bootstrap_interval(samples=spread, n_boot=1000))[0]
-    assert w_spread > 2 * w_same
+    same = np.stack([(rng.random(300) < 0.6).astype(float) for _ in range(3)])
+    spread = np.stack([(rng.random(300) < p).astype(float) for p in (0.4, 0.6, 0.8)])
+    w_same = stats.seed_query_interval(samples=same)
+    w_spread = stats.seed_query_interval(samples=spread)
+    assert w_spread.high - w_spread.low > 3 * (w_same.high - w_same.low)
 
 
-def test_bootstrap_is_reproducible_with_its_seed() -> None:
-    x = np.arange(20, dtype=float)
-    assert stats.bootstrap_interval(samples=[x], seed=3) == stats.bootstrap_interval(samples=[x], seed=3)
+def test_paired_test_one_seed_binary_is_mcnemar_and_says_so() -> None:
+    rng = np.random.default_rng(3)
+    a = (rng.random(200) < 0.5).astype(float)
+    b = np.where(rng.random(200) < 0.2, 1.0, a)
+    c = stats.paired_test(base=a[None], other=b[None])
+    assert c.test == "mcnemar" and not c.seed_variance
+    assert c.p_value == pytest.approx(stats.mcnemar_exact(a=a, b=b)) and c.delta == pytest.approx(b.mean() - a.mean())
+
+
+def test_paired_test_of_a_nonlinear_statistic_uses_the_shared_bootstrap() -> None:
+    rng = np.random.default_rng(4)
+    a = (rng.random((3, 300)) < 0.4).astype(float)
+    b = (rng.random((3, 300)) < 0.7).astype(float)
+    def median_like(x: np.ndarray) -> float:
+        return float(np.mean(x) ** 2)
+    c = stats.paired_test(base=a, other=b, statistic=median_like, n_boot=300)
+    assert c.test == "seed-query-t" and c.seed_variance and c.p_value < 0.01
+    same = stats.paired_test(base=a, other=a.copy(), statistic=median_like, n_boot=300)
+    assert same.delta == 0 and same.p_value == pytest.approx(1.0)
+
+
+def test_shapes_are_checked() -> None:
+    with pytest.raises(ValueError, match="same"):
+        stats.paired_test(base=np.ones((2, 3)), other=np.ones((2, 4)))
+    with pytest.raises(ValueError, match="level"):
+        stats.interval_from_moments(stats.mean_moments([np.ones((2, 3))]), level=1.5)
+
+
+# --------------------------------------------------------------------------- simulation
+# A crossed seed x query world: query q has a difficulty p_q ~ U(mu - 0.35, mu + 0.35) shared by
+# every seed and every row, seed s of a row shifts it by u_s ~ N(0, 0.02) (a seed std of 2 points
+# of R@1), and each (seed, query) hit is Bernoulli(p_q + u_s). The truth a row's interval should
+# cover is its expected R@1 over queries and seeds, mu.
+QUERIES, SEED_STD = 300, 0.02
+
+
+def _world(rng: np.random.Generator, *, reps: int, seeds: int, mu: float, difficulty: np.ndarray | None = None,
+           effect: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    if difficulty is None:
+        difficulty = mu + rng.uniform(-0.35, 0.35, (reps, 1, QUERIES))
+    shift = rng.normal(0.0, SEED_STD, (reps, seeds, 1))
+    p = np.clip(difficulty + effect + shift, 0.0, 1.0).astype(np.float32)
+    return (rng.random((reps, seeds, QUERIES), dtype=np.float32) < p).astype(np.float32), difficulty
+
+
+@pytest.mark.parametrize("seeds", [2, 3, 5])
+def test_simulated_type_one_error_and_power(seeds: int) -> None:
+    """Under a true null (two rows, same difficulty per query, independent seeds) the test rejects
+    at alpha 0.05 at its nominal rate; 10,000 / 4,000 / 4,000 replicates (binomial SE 0.002-0.0035).
+
+    Measured (these seeds): type-I 0.038 / 0.043 / 0.044 for 2 / 3 / 5 seeds per row (0.039 with 20,000
+    replicates at 2 seeds: slightly conservative by design, see orchestrator/stats.py); power against
+    a 5-point R@1 gain, 300 queries: 0.14 / 0.29 / 0.55. (The former test on seed-averaged hits had
+    0.087 type-I at 3 seeds.) Power is low with 2-3 seeds because the seed std of 2 points alone
+    gives the difference of two 2-seed means an SD of 2 points, plus the per-seed binomial noise.
+    """
+    reps = {2: 10_000, 3: 4_000, 5: 4_000}[seeds]  # 2 seeds sit nearest the window's edge: more replicates
+    rng = np.random.default_rng(100 + seeds)
+    base, difficulty = _world(rng, reps=reps, seeds=seeds, mu=0.45)
+    same, _ = _world(rng, reps=reps, seeds=seeds, mu=0.45, difficulty=difficulty)
+    better, _ = _world(rng, reps=reps, seeds=seeds, mu=0.45, difficulty=difficulty, effect=0.05)
+    _, p_null = stats.paired_test_from_moments(stats.mean_moments([base, same]))
+    _, p_alt = stats.paired_test_from_moments(stats.mean_moments([base, better]))
+    type_one, power = float(np.mean(p_null < 0.05)), float(np.mean(p_alt < 0.05))
+    print(f"seeds={seeds}: type-I {type_one:.4f}, power(5 points) {power:.3f}")
+    assert 0.035 <= type_one <= 0.065
+    assert power > {2: 0.08, 3: 0.2, 5: 0.45}[seeds]  # a floor under the measured value, not the claim
+
+
+@pytest.mark.parametrize("seeds", [2, 3, 5])
+def test_simulated_interval_coverage(seeds: int) -> None:
+    """95% intervals of a row cover its true R@1 0.92-0.98 of the time; 2,000 replicates (SE 0.005).
+
+    Measured (these seeds): 0.966 / 0.966 / 0.968 for 2 / 3 / 5 seeds. The two-stage bootstrap it
+    replaces covered 0.74 with 3 seeds.
+    """
+    reps = 2_000
+    rng = np.random.default_rng(200 + seeds)
+    x, _ = _world(rng, reps=reps, seeds=seeds, mu=0.5)
+    _, low, high = stats.interval_from_moments(stats.mean_moments([x]))
+    coverage = float(np.mean((low <= 0.5) & (0.5 <= high)))
+    print(f"seeds={seeds}: coverage {coverage:.4f}")
+    assert 0.92 <= coverage <= 0.98

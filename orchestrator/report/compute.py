@@ -1,0 +1,371 @@
+"""The pure part of a report: finished runs in, the table model out (no I/O).
+
+Values are recomputed from each run's per-query test outcomes where they exist (Recall@N with the
+run's own `eval.no_positive` policy, max F1 with the run's own definition), so the point value,
+its interval and the paired test all use the same numbers; otherwise the logged metric is used
+and the cell has no interval. Delta and p are those of the FIRST metric of the table (the column
+they sit beside), on the same split and scope.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from orchestrator import stats, tags
+from orchestrator.errors import UserError
+from orchestrator.evaluate import max_f1, pr_curve
+from orchestrator.report.metrics import (
+    BEST_EPOCH,
+    F1_DEFINITION_PARAM,
+    F1_DEFINITIONS,
+    MetricName,
+    known_metrics,
+    parse_metric,
+)
+from orchestrator.study import DEFAULT_METRICS, Study
+from orchestrator.util import suggest
+
+ALPHA = 0.05
+MIN_SEEDS = 2
+UNTRAINED_EPOCH = 0  # the checkpoint validated before the first training step
+
+# Marks in a row's "marks" column; the footer explains the ones used.
+MARK_UNTRAINED = "U"
+MARK_NO_PRETRAINED = "P"
+MARK_MIXED_NUMERICS = "N"
+MARK_MIXED_F1 = "F"
+MARKS = {
+    MARK_UNTRAINED: "a seed's selected checkpoint is the untrained model (epoch 0): the row did not learn",
+    MARK_NO_PRETRAINED: f"compared with the paper's values but trained without pretrained weights "
+                        f"({tags.PRETRAINED}=none)",
+    MARK_MIXED_NUMERICS: "the row's seeds ran under different torch thread counts, devices or precisions "
+                         "(results differ across them)",
+    MARK_MIXED_F1: "the row's seeds used different max F1 definitions",
+}
+# What makes numbers of one config differ between machines (tags by the runner): seeds of one row
+# should agree on all of them.
+NUMERICS_TAGS = (tags.TORCH_THREADS, tags.DEVICE, tags.PRECISION)
+
+
+# --------------------------------------------------------------------------- inputs
+@dataclass(frozen=True)
+class QueryOutcomes:
+    """Per-query test outcomes of one run (the columns of evaluate.QueryRecords that matter here)."""
+
+    query: np.ndarray  # (Q,) int, index in the split (pairs queries across runs and rows)
+    rank: np.ndarray  # (Q,) int, 1-based rank of the first positive; 0 = no positive in the database
+    top1_similarity: np.ndarray  # (Q,) float
+    sequence: np.ndarray | None = None  # (Q,) str, the query's test sequence, when the run logged it
+
+
+@dataclass(frozen=True)
+class RunResult:
+    row: str
+    seed: int
+    config_hash: str
+    run_id: str
+    metrics: Mapping[str, float]  # as logged, our names ("test/recall@1", "best/val/recall@1", "best_epoch")
+    duration_s: float | None
+    queries: QueryOutcomes | None
+    no_positive: str = "exclude"  # the run's eval.no_positive policy
+    tags: Mapping[str, str] = field(default_factory=dict)
+    params: Mapping[str, str] = field(default_factory=dict)  # the flattened config, as logged
+
+    @property
+    def selected_epoch(self) -> int | None:
+        """Epoch of the checkpoint the test numbers come from (validation-selected); None if not logged."""
+        value = self.metrics.get(BEST_EPOCH)
+        return int(value) if value is not None and math.isfinite(value) else None
+
+    @property
+    def f1_definition(self) -> str | None:
+        """The max F1 definition the run used (tag, else its config); None for runs from before the setting."""
+        value = self.tags.get(tags.MAX_F1_DEFINITION) or self.params.get(F1_DEFINITION_PARAM)
+        return value or None
+
+
+# --------------------------------------------------------------------------- table model
+@dataclass(frozen=True)
+class Cell:
+    n: int
+    mean: float
+    std: float
+    ci: tuple[float, float]
+    delta: float | None  # mean - baseline mean
+    best: bool = False
+
+
+@dataclass(frozen=True)
+class RowReport:
+    name: str
+    switches: Mapping[str, bool | str]
+    seeds: int  # finished runs aggregated
+    planned_seeds: int
+    cells: Mapping[str, Cell]  # metric -> cell
+    p_value: float | None  # paired test vs baseline on the table's first metric (raw)
+    p_adjusted: float | None  # Holm-corrected over the rows compared
+    test: str  # "seed-query-t" | "mcnemar" | "query-only" | ""
+    reference: Mapping[str, float]  # paper values (recall in percent, max_f1 in [0, 1])
+    train_s: float | None  # mean wall time of a run
+    params: int | None  # trainable parameters of the row's model
+    run_ids: tuple[str, ...] = ()  # in seed order
+    run_seeds: tuple[int, ...] = ()
+    epochs: tuple[int | None, ...] = ()  # selected checkpoint epoch per run, in seed order
+    marks: tuple[str, ...] = ()  # MARKS keys
+
+    @property
+    def flagged(self) -> bool:
+        return self.seeds < MIN_SEEDS
+
+
+@dataclass(frozen=True)
+class Report:
+    study: str
+    description: str
+    baseline: str | None
+    metrics: tuple[str, ...]
+    rows: tuple[RowReport, ...]
+    reference_source: str | None
+    notes: tuple[str, ...] = field(default_factory=tuple)
+    scope: str = ""  # "" = all test queries; else e.g. "sequence 2013_05_28_drive_0000_sync"
+    f1_definition: str | None = None  # the runs' max F1 definition ("mixed" when they disagree)
+
+    @property
+    def compared_metric(self) -> str | None:
+        """The metric Delta and p are about (the first column)."""
+        return self.metrics[0] if self.metrics else None
+
+
+# --------------------------------------------------------------------------- per-query samples
+def _keep(q: QueryOutcomes, *, scope: str | None) -> np.ndarray | None:
+    """Mask of the queries in `scope` (None = all); None when the outcomes cannot tell the scope apart."""
+    if scope is None:
+        return np.ones(q.rank.shape, dtype=bool)
+    if q.sequence is None or scope not in set(q.sequence.tolist()):
+        return None
+    return q.sequence == scope
+
+
+def query_samples(r: RunResult, metric: MetricName) -> tuple[np.ndarray, np.ndarray] | None:
+    """(query indices, per-query samples) a test metric of this run is the statistic of; None if not per-query."""
+    q = r.queries
+    if q is None or metric.split != "test" or metric.direction != "2d3d":
+        return None
+    keep = _keep(q, scope=metric.scope)
+    if keep is None:
+        return None
+    if metric.base.startswith("recall@"):
+        if r.no_positive == "exclude":
+            keep = keep & (q.rank > 0)
+        n = int(metric.base.split("@", 1)[1])
+        return q.query[keep], ((q.rank > 0) & (q.rank <= n))[keep].astype(np.float64)
+    if metric.base == "max_f1":
+        correct = (q.rank == 1).astype(np.float64)
+        # Columns: top-1 similarity, top-1 within the radius, and what counts as a miss when rejected:
+        # the paper's definition judges the top-1 only; the retrieval one asks if any positive exists.
+        counts = correct if r.f1_definition == "paper" else (q.rank > 0).astype(np.float64)
+        return q.query[keep], np.stack([q.top1_similarity, correct, counts], 1)[keep]
+    return None
+
+
+def _statistic(metric: MetricName) -> stats.Statistic | None:
+    """None = the per-query mean (closed form in stats); max F1 is a statistic of the whole sample."""
+    if metric.base == "max_f1":
+        def f1(a: np.ndarray) -> float:
+            curve = pr_curve(top1_similarity=a[:, 0], top1_is_positive=a[:, 1] > 0.5, has_positive=a[:, 2] > 0.5)
+            return float(max_f1(curve)[0])
+        return f1
+    return None
+
+
+def _value(samples: np.ndarray, statistic: stats.Statistic | None) -> float:
+    if statistic is None:
+        return float(np.mean(samples)) if len(samples) else math.nan
+    return statistic(samples)
+
+
+def run_value(r: RunResult, metric: str) -> float:
+    m = parse_metric(metric)
+    got = query_samples(r, m)
+    if got is not None and len(got[0]):
+        return _value(got[1], _statistic(m))
+    value = r.metrics.get(m.logged)
+    return float(value) if value is not None else math.nan
+
+
+def aligned_samples(runs: Sequence[RunResult], metric: MetricName) -> np.ndarray | None:
+    """(seeds, common queries[, columns]) samples of the runs on the queries all of them have; None if any lacks them."""
+    got = [query_samples(r, metric) for r in runs]
+    if not runs or any(g is None for g in got):
+        return None
+    common = set.intersection(*(set(g[0].tolist()) for g in got))  # type: ignore[index]
+    if not common:
+        return None
+    order = np.array(sorted(common))
+    out = []
+    for ids, values in got:  # type: ignore[misc]
+        pos = {int(i): j for j, i in enumerate(ids)}
+        out.append(values[[pos[int(i)] for i in order]])
+    return np.stack(out)
+
+
+# --------------------------------------------------------------------------- the table
+def resolve_metrics(requested: Sequence[str], *, results: Sequence[RunResult]) -> tuple[str, ...]:
+    """Canonical names of the requested columns; UserError naming the known ones for an unknown name."""
+    known = known_metrics(results)
+    for r in results:  # what per-query outcomes give, logged or not
+        if r.queries is not None:
+            scopes = [None, *sorted(set(r.queries.sequence.tolist()))] if r.queries.sequence is not None else [None]
+            for scope in scopes:
+                prefix = "test/" if scope is None else f"test/{scope}/"
+                known.update(f"{prefix}{base}" for base in ("recall@1", "recall@5", "recall@10", "recall@20", "max_f1"))
+    out = []
+    for text in requested:
+        m = parse_metric(text)
+        name = m.name
+        if any(query_samples(r, m) is not None for r in results):
+            known.add(name)  # any recall@N the ranks give
+        if results and name not in known:
+            listed = sorted(k for k in known if "/" not in k.split("/", 1)[1])  # pooled metrics first
+            raise UserError(f"--metric {text!r}: no run of the study logged {name!r}{suggest(name, known)} "
+                            f"(known: {', '.join(listed)})")
+        out.append(name)
+    return tuple(out)
+
+
+def compute_report(
+    study: Study,
+    *,
+    results: Sequence[RunResult],
+    metrics: Sequence[str] | None = None,
+    params: Mapping[str, int | None] | None = None,
+    n_boot: int = 1000,
+    seed: int = 0,
+    scope: str = "",
+) -> Report:
+    """Aggregate finished runs into the table model (pure: no I/O).
+
+    `metrics` None = DEFAULT_METRICS, shown empty where runs lack them; named metrics must be known
+    (UserError listing the known ones otherwise).
+    """
+    metrics = (tuple(parse_metric(m).name for m in DEFAULT_METRICS) if metrics is None
+               else resolve_metrics(metrics, results=results))
+    by_hash: dict[str, RunResult] = {r.config_hash: r for r in results}
+    baseline = study.baseline
+    row_runs: dict[str, list[RunResult]] = {}
+    for row in study.rows:
+        runs = [by_hash[r.config_hash] for r in study.runs_of(row) if r.config_hash in by_hash]
+        row_runs[row] = sorted(runs, key=lambda r: r.seed)
+
+    cells = {row: {m: _cell(runs, parse_metric(m), n_boot=n_boot, seed=seed) for m in metrics}
+             for row, runs in row_runs.items()}
+    _mark_deltas_and_best(cells, baseline=baseline, metrics=metrics)
+    tests = _tests(row_runs, baseline=baseline, metric=metrics[0] if metrics else None, n_boot=n_boot, seed=seed)
+    compared = [row for row in study.rows if tests[row][0] is not None]
+    adjusted = dict(zip(compared, stats.holm([tests[r][0] for r in compared]), strict=True))
+
+    ref = study.spec.reference
+    rows = []
+    for row, runs in row_runs.items():
+        durations = [r.duration_s for r in runs if r.duration_s is not None]
+        reference = dict(ref.values.get(row, {})) if ref else {}
+        rows.append(RowReport(
+            name=row, switches=study.switch_values().get(row, {}), seeds=len(runs),
+            planned_seeds=len(study.runs_of(row)), cells=cells[row], p_value=tests[row][0],
+            p_adjusted=adjusted.get(row), test=tests[row][1], reference=reference,
+            train_s=float(np.mean(durations)) if durations else None, params=(params or {}).get(row),
+            run_ids=tuple(r.run_id for r in runs), run_seeds=tuple(r.seed for r in runs),
+            epochs=tuple(r.selected_epoch for r in runs), marks=_marks(runs, compared_with_paper=bool(reference)),
+        ))
+    definitions = {r.f1_definition for r in results}
+    f1_definition = definitions.pop() if len(definitions) == 1 else ("mixed" if definitions else None)
+    report = Report(study=study.name, description=study.spec.description, baseline=baseline, metrics=metrics,
+                    rows=tuple(rows), reference_source=ref.source if ref else None, scope=scope,
+                    f1_definition=f1_definition)
+    return replace(report, notes=tuple(_notes(report, compared=len(compared))))
+
+
+def _cell(runs: Sequence[RunResult], metric: MetricName, *, n_boot: int, seed: int) -> Cell:
+    summary = stats.summarize([run_value(r, metric.name) for r in runs])
+    samples = aligned_samples(runs, metric)
+    ci = (math.nan, math.nan)
+    if samples is not None:
+        iv = stats.seed_query_interval(samples=samples, statistic=_statistic(metric), n_boot=n_boot, seed=seed)
+        ci = (iv.low, iv.high)
+    return Cell(n=summary.n, mean=summary.mean, std=summary.std, ci=ci, delta=None)
+
+
+def _mark_deltas_and_best(cells: dict[str, dict[str, Cell]], *, baseline: str | None,
+                          metrics: Sequence[str]) -> None:
+    for metric in metrics:
+        base = cells.get(baseline, {}).get(metric) if baseline else None
+        for row, row_cells in cells.items():
+            c = row_cells[metric]
+            if base is not None and row != baseline and c.n and base.n:
+                row_cells[metric] = replace(c, delta=c.mean - base.mean)
+        means = {row: cells[row][metric].mean for row in cells if cells[row][metric].n}
+        if means:  # best = highest mean (every metric shown is higher-is-better)
+            top = max(means.values())
+            for row, value in means.items():
+                if value == top:
+                    cells[row][metric] = replace(cells[row][metric], best=True)
+
+
+def _tests(row_runs: Mapping[str, list[RunResult]], *, baseline: str | None, metric: str | None, n_boot: int,
+           seed: int) -> dict[str, tuple[float | None, str]]:
+    out: dict[str, tuple[float | None, str]] = {row: (None, "") for row in row_runs}
+    if baseline is None or metric is None or not row_runs.get(baseline):
+        return out
+    m = parse_metric(metric)
+    for row, runs in row_runs.items():
+        if row == baseline or not runs:
+            continue
+        # Both rows on the queries every run of either has: the same indices are resampled for all.
+        samples = aligned_samples([*row_runs[baseline], *runs], m)
+        if samples is None:
+            continue
+        k = len(row_runs[baseline])
+        c = stats.paired_test(base=samples[:k], other=samples[k:], statistic=_statistic(m), n_boot=n_boot, seed=seed)
+        out[row] = (c.p_value, c.test)
+    return out
+
+
+def _marks(runs: Sequence[RunResult], *, compared_with_paper: bool) -> tuple[str, ...]:
+    marks = []
+    if any(r.selected_epoch == UNTRAINED_EPOCH for r in runs):
+        marks.append(MARK_UNTRAINED)
+    if compared_with_paper and any(r.tags.get(tags.PRETRAINED) == "none" for r in runs):
+        marks.append(MARK_NO_PRETRAINED)
+    if any(len({r.tags.get(t) for r in runs if r.tags.get(t)}) > 1 for t in NUMERICS_TAGS):
+        marks.append(MARK_MIXED_NUMERICS)
+    if len({r.f1_definition for r in runs}) > 1:
+        marks.append(MARK_MIXED_F1)
+    return tuple(marks)
+
+
+def _notes(report: Report, *, compared: int) -> list[str]:
+    notes = []
+    metric = report.compared_metric
+    if compared and metric:
+        notes.append(
+            f"Δ and p: {metric} against '{report.baseline}' on the queries both rows have; p two-sided, "
+            f"Holm-corrected over {compared} rows, * = p < {ALPHA}. Test: t on the difference of seed means with the "
+            "seed variance pooled over both rows (df = seeds - 2) plus the shared-query variance; with one seed in "
+            "both rows McNemar's exact test (R@N) or a query-bootstrap test (max F1)")
+    elif report.baseline is not None and metric:
+        notes.append(f"no paired test: {metric} has no per-query outcomes in these runs (logged values only)")
+    single = [r.name for r in report.rows if r.seeds == 1]
+    if single:
+        notes.append(f"† = one finished seed ({', '.join(single)}): seed variance is not accounted for in its "
+                     "interval or test (they cover the sample of test queries only)")
+    used = sorted({m for r in report.rows for m in r.marks})
+    notes += [f"{m} = {MARKS[m]}" for m in used]
+    if report.f1_definition is not None and any(parse_metric(m).base == "max_f1" for m in report.metrics):
+        notes.append(f"max F1: {F1_DEFINITIONS.get(report.f1_definition, report.f1_definition)}")
+    elif any(parse_metric(m).base == "max_f1" for m in report.metrics):
+        notes.append(f"max F1: {F1_DEFINITIONS['retrieval']} (runs from before the definition was logged)")
+    return notes
