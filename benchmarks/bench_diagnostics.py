@@ -23,6 +23,7 @@ from pathlib import Path
 from orchestrator.config import parse_set_options, resolve_config
 from orchestrator.data.datasets import build_datasets
 from orchestrator.data.synth import synthesize
+from orchestrator.runner import evaluate_test_split
 from orchestrator.train import train
 
 
@@ -48,10 +49,11 @@ def main() -> None:
     t0 = time.monotonic()
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
     result = train(cfg, datasets=datasets, run_dir=out / "run", device="cpu")
+    diag = evaluate_test_split(cfg, datasets=datasets, checkpoint=result.best_checkpoint, plots_dir=out / "run" / "plots",
+                               device="cpu").diagnostics
     run_s = time.monotonic() - t0
-    diag = result.diagnostics
-    if diag is None or diag.error:
-        raise SystemExit(f"diagnostics failed: {diag.error if diag else 'not drawn'}")
+    if diag.error:
+        raise SystemExit(f"diagnostics failed: {diag.error}")
     print(f"run ({args.preset}, {result.epochs_done} epochs, {len(datasets.test.queries)} test queries, "
           f"{len(datasets.test.database)} submaps, tracking off): {run_s:.1f} s")
     print(f"diagnostics: {len(diag.plots)} PNGs in {diag.seconds:.2f} s -> {out / 'run' / 'plots'}")

@@ -2,7 +2,7 @@
 
 Random inputs of the preset's shapes (the step time does not depend on the data), a few warm-up
 steps, then the median of N timed optimiser steps. The "auto" precision rule in
-orchestrator/train.py (bf16 on CPU only with native bf16 units) was decided from this script.
+orchestrator/train/precision.py (bf16 on CPU only with native bf16 units) was decided from this script.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_precision.py [--steps 10] [--presets tiny small]
 """

@@ -1,6 +1,6 @@
 """Diagnostic PNGs of a trained run and of a study: computes the inputs of `orchestrator.plots`.
 
-Called once at the end of a run by `orchestrator.train.write_diagnostics` (test split, best
+Called once at the end of a run by `orchestrator.runner.write_diagnostics` (test split, best
 checkpoint, the descriptors and retrieval that evaluation already computed); the runner logs the
 PNGs under the run's `plots/` artifacts. Direct use::
 

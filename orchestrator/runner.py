@@ -1,7 +1,10 @@
 """One tracked run: config -> datasets -> train -> evaluate -> MLflow (the Run API of the contracts).
 
-`execute_run` is what `i2ploc train`, studies and tuning all call. It owns the MLflow run's
-life cycle: creation (or reopening when `run_dir/last.pt` names a run), provenance, the final
+`execute_run` is what `i2ploc train`, studies and tuning all call. The training loop
+(`orchestrator.train`) only trains and selects a checkpoint on validation; the runner then
+evaluates the test split once from that checkpoint and draws the run's diagnostic plots
+(`evaluate_test_split`). It owns the MLflow run's life cycle: creation (or reopening when
+`run_dir/last.pt` names a run), provenance, the final
 metrics and artifacts, and the terminal status:
 FINISHED; FAILED with the error as a tag (NaN loss, any exception); KILLED on Ctrl-C (the
 KeyboardInterrupt is re-raised afterwards so that a study loop stops too); or the status a
@@ -17,6 +20,7 @@ import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from orchestrator import tracking
 from orchestrator.config import RunConfig, config_hash, config_to_yaml, flatten_config
@@ -25,15 +29,16 @@ from orchestrator.data.lineage import describe as describe_dataset
 from orchestrator.errors import StopRun, UserError
 from orchestrator.evaluate import EvalResult
 from orchestrator.train import (
-    Diagnostics,
     TrainingDiverged,
     encode_normalised,
     evaluate_encoded,
     load_checkpoint,
+    load_weights,
+    prefixed,
     read_run_id,
+    resolve_device,
     resolve_precision,
     train,
-    write_diagnostics,
 )
 
 log = logging.getLogger(__name__)
@@ -43,6 +48,7 @@ BEST_CHECKPOINT_ARTIFACT = "checkpoints/best.pt"
 EVALUATED_RUN_TAG = "i2ploc.evaluated_run"  # on an evaluation run: the training run it evaluated
 DIAGNOSTICS_ERROR_TAG = "i2ploc.diagnostics_error"  # why some diagnostic plots are missing
 PLOTS_ARTIFACT_DIR = "plots"
+DIAGNOSTIC_EXAMPLES = 3  # test queries shown with saliency, clusters and top-5 retrieval
 
 
 @dataclass
@@ -80,21 +86,23 @@ def execute_run(
     try:
         result = train(cfg, datasets=datasets, run_dir=run_dir, tracker=tracker, epoch_callback=epoch_callback,
                        quiet=quiet, device=device)
+        final = evaluate_test_split(cfg, datasets=datasets, checkpoint=result.best_checkpoint,
+                                    plots_dir=run_dir / "plots", device=device)
+        metrics = {**{k: v for k, v in result.metrics.items() if k != "best_epoch"}, **final.metrics,
+                   "best_epoch": result.metrics["best_epoch"]}
         # Per-epoch "val/..." stays the history; the selected checkpoint's values go under "best/", at the
         # step of the epoch they were measured in (so a chart puts them on the curve); the rest at the end.
-        tracker.log_metrics({f"best/{k}": v for k, v in result.metrics.items() if k.startswith("val/")},
+        tracker.log_metrics({f"best/{k}": v for k, v in metrics.items() if k.startswith("val/")},
                             step=result.best_epoch)
-        tracker.log_metrics({k: v for k, v in result.metrics.items() if not k.startswith("val/")},
+        tracker.log_metrics({k: v for k, v in metrics.items() if not k.startswith("val/")},
                             step=result.epochs_done)
         if result.stop_reason:
             tracker.set_tags({tracking.STOP_REASON_TAG: result.stop_reason})
-        if result.test is not None:
-            log_eval_artifacts(tracker, result.test, split="test")
-        if result.diagnostics is not None:
-            log_diagnostics(tracker, result.diagnostics)
+        log_eval_artifacts(tracker, final.result, split="test")
+        log_diagnostics(tracker, final.diagnostics)
         tracker.log_artifact(run_dir / "best.pt", artifact_path="checkpoints")
         tracker.terminate(status="FINISHED")
-        return RunOutcome(run_id=tracker.run_id, status="FINISHED", metrics=result.metrics, error=None,
+        return RunOutcome(run_id=tracker.run_id, status="FINISHED", metrics=metrics, error=None,
                           duration_s=time.monotonic() - t0)
     except StopRun as stop:
         tracker.set_tags({tracking.STOP_REASON_TAG: stop.reason})
@@ -145,6 +153,67 @@ def log_dataset(tracker: tracking.RunTracker, cfg: RunConfig, *, context: str) -
     lin = describe_dataset(cfg.data)
     tracking.log_dataset(tracker, name=lin.name, path=lin.path, digest=lin.digest, context=context,
                          profile=lin.profile)
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    plots: dict[str, Path]  # {plot name: PNG}, e.g. "pr_curve", "retrieval_0"
+    seconds: float  # rendering time (the overhead benchmark reads it)
+    error: str | None = None  # why rendering stopped early (the plots written until then are kept)
+
+
+@dataclass(frozen=True)
+class FinalTest:
+    metrics: dict[str, float]  # "test/recall@1", ...
+    result: EvalResult
+    diagnostics: Diagnostics  # the test split's PNGs
+
+
+def evaluate_test_split(cfg: RunConfig, *, datasets: Any, checkpoint: Path, plots_dir: Path, device: str | None = None
+              ) -> FinalTest:
+    """The test split evaluated once, from the selected checkpoint (best.pt), and its diagnostic plots."""
+    from models.i2ploc import build_model  # torch: loaded by train anyway
+
+    dev = resolve_device(device)
+    precision = resolve_precision(cfg.train.precision, device=dev)
+    best = load_weights(checkpoint)
+    model = build_model(cfg.model).to(dev)
+    model.load_state_dict(best["model"])
+    enc = encode_normalised(model=model, split=datasets.test, cfg=cfg, device=dev, precision=precision)
+    result = evaluate_encoded(enc=enc, cfg=cfg)
+    diagnostics = write_diagnostics(model=model, split=datasets.test, enc=enc, result=result, cfg=cfg,
+                                    out_dir=plots_dir)
+    return FinalTest(metrics=prefixed(result.metrics, "test"), result=result, diagnostics=diagnostics)
+
+
+def write_diagnostics(*, model: Any, split: Any, enc: Mapping[str, Any], result: EvalResult, cfg: RunConfig,
+                      out_dir: Path) -> Diagnostics:
+    """The per-run PNGs of an evaluated split from its descriptors and retrieval (nothing is encoded again).
+
+    A figure that fails to draw must not cost the run its trained model and metrics: the error is
+    logged with its traceback and returned, and the run carries on.
+    """
+    from orchestrator.diagnostics import write_run_diagnostics  # matplotlib only where figures are made
+
+    t0 = time.monotonic()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob("*.png"):  # an earlier attempt's (resume): only this model's plots get logged
+        stale.unlink()
+    full = cfg.eval.diagnostics
+    try:
+        written = write_run_diagnostics(
+            model=model, split=split, query_descriptors=enc["img"], database_descriptors=enc["pc"],
+            query_positions=enc["img_pos"], database_positions=enc["pc_pos"], out_dir=out_dir,
+            positive_radius=cfg.eval.positive_radius, no_positive=cfg.eval.no_positive,
+            num_examples=DIAGNOSTIC_EXAMPLES if full else 0, embedding=full, seed=cfg.train.seed,
+            evaluated=result.image_to_points)
+        error = None
+    except Exception as err:
+        log.exception("diagnostic plots of the %s split failed", getattr(split, "name", "?"))
+        error = f"{type(err).__name__}: {err}"
+        # what was written before the failure is still worth keeping
+        written = {p.stem: p for p in sorted(out_dir.glob("*.png"))}
+    return Diagnostics(plots=written, seconds=time.monotonic() - t0, error=error)
 
 
 def log_eval_artifacts(tracker: tracking.RunTracker, result: EvalResult, *, split: str) -> None:
@@ -203,7 +272,6 @@ def evaluate_checkpoint(
     The evaluation run goes to the training run's experiment (or "eval") with the tag
     `i2ploc.evaluated_run` = the training run's id, so the two stay linked.
     """
-    import torch
 
     from models.i2ploc import build_model
 
@@ -237,7 +305,7 @@ def evaluate_checkpoint(
         cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": data})})
     train_run_id = train_run_id or ckpt.get("mlflow_run_id") or None
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = resolve_device(device)
     precision = resolve_precision(cfg.train.precision, device=dev)
     model = build_model(cfg.model).to(dev)
     model.load_state_dict(ckpt["model"])

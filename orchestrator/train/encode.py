@@ -1,0 +1,90 @@
+"""Descriptors of an evaluation split (queries: images; database: point clouds) and their retrieval metrics.
+
+The same encoding serves the validation of every epoch, the final test evaluation (runner) and
+`i2ploc eval`; the loaders here are also what the training loop iterates.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from models.i2ploc import SaliencyI2PLoc
+from orchestrator import evaluate
+from orchestrator.config import RunConfig
+from orchestrator.train.precision import autocast
+
+
+def make_loader(ds: Dataset, *, batch_size: int, shuffle: bool, seed: int, workers: int, drop_last: bool = False
+                ) -> DataLoader:
+    # An explicit generator: shuffling and worker seeds never draw from (and so never shift) the
+    # global torch RNG, and the order of epoch e is a function of (seed, e) alone.
+    gen = torch.Generator()
+    gen.manual_seed(seed)
+    return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=workers, drop_last=drop_last,
+                      generator=gen, worker_init_fn=_worker_init if workers else None,
+                      persistent_workers=False)
+
+
+def _worker_init(worker_id: int) -> None:
+    # torch gives each worker a distinct seed derived from the loader's generator; python and
+    # numpy in the worker would otherwise start from the same forked state in every worker.
+    seed = torch.initial_seed() % 2**32
+    random.seed(seed)
+    np.random.seed(seed)
+
+
+@torch.no_grad()
+def encode_split(*, model: SaliencyI2PLoc, split: Any, batch_size: int, device: torch.device, precision: str,
+                 workers: int = 0) -> dict[str, np.ndarray]:
+    """Descriptors and positions of an EvalSplit's queries (images) and database (point clouds)."""
+    was_training = model.training
+    model.eval()
+    out: dict[str, list[np.ndarray]] = {"img": [], "img_pos": [], "pc": [], "pc_pos": []}
+    try:
+        for batch in make_loader(split.queries, batch_size=batch_size, shuffle=False, seed=0, workers=workers):
+            with autocast(device, precision):
+                d = model.encode_image(batch["image"].to(device)).descriptor
+            out["img"].append(d.float().cpu().numpy())
+            out["img_pos"].append(batch["position"].double().numpy())
+        for batch in make_loader(split.database, batch_size=batch_size, shuffle=False, seed=0, workers=workers):
+            with autocast(device, precision):
+                d = model.encode_points(batch["neighborhoods"].to(device), batch["centers"].to(device)).descriptor
+            out["pc"].append(d.float().cpu().numpy())
+            out["pc_pos"].append(batch["position"].double().numpy())
+    finally:
+        model.train(was_training)
+    return {k: np.concatenate(v) if v else np.zeros((0, 2)) for k, v in out.items()}
+
+
+def encode_normalised(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
+                      ) -> dict[str, np.ndarray]:
+    """`encode_split` with unit-length descriptors: what evaluation and the diagnostics both take."""
+    enc = encode_split(model=model, split=split, batch_size=cfg.eval.batch_size, device=device, precision=precision,
+                       workers=cfg.data.workers)
+    # Descriptors computed under bf16 are renormalised in fp32 so that cosine = dot product holds.
+    for key in ("img", "pc"):
+        enc[key] = enc[key] / np.maximum(np.linalg.norm(enc[key], axis=1, keepdims=True), 1e-12)
+    return enc
+
+
+def evaluate_encoded(*, enc: Mapping[str, np.ndarray], cfg: RunConfig) -> evaluate.EvalResult:
+    return evaluate.evaluate_split(image_descriptors=enc["img"], image_positions=enc["img_pos"],
+                                   point_descriptors=enc["pc"], point_positions=enc["pc_pos"],
+                                   radius=cfg.eval.positive_radius, recall_ns=cfg.eval.recall_at,
+                                   no_positive=cfg.eval.no_positive)
+
+
+def evaluate_model(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
+                   ) -> evaluate.EvalResult:
+    return evaluate_encoded(enc=encode_normalised(model=model, split=split, cfg=cfg, device=device,
+                                                  precision=precision), cfg=cfg)
+
+
+def prefixed(metrics: Mapping[str, float], prefix: str) -> dict[str, float]:
+    return {f"{prefix}/{k}": float(v) for k, v in metrics.items()}

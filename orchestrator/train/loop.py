@@ -1,0 +1,272 @@
+"""The training loop of one run (METHOD.md section 7), independent of how the run is tracked.
+
+`train(...)` takes the resolved config, the datasets, a run folder and a tracker (MLflow or a
+null tracker) and returns the selected checkpoint's validation metrics. It validates before
+training (epoch 0 = the untrained model) and after every epoch and keeps the best checkpoint by
+a validation metric; the test split is not touched here (the runner evaluates it once, from
+best.pt). Checkpoints are written atomically every epoch; when `run_dir/last.pt` exists the loop
+continues from it and, at an epoch boundary, reproduces the uninterrupted run exactly (same
+batches, same RNG draws).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from models.i2ploc import SaliencyI2PLoc, build_model
+from models.losses import I2PLoss, build_loss
+from orchestrator.config import RunConfig, config_hash
+from orchestrator.log import console
+from orchestrator.tracking import NullTracker, RunTracker
+from orchestrator.train.checkpoint import (
+    CHECKPOINT_FORMAT,
+    load_checkpoint,
+    load_weights,
+    rng_state,
+    save_atomic,
+    seed_everything,
+    set_rng_state,
+)
+from orchestrator.train.encode import evaluate_model, make_loader, prefixed
+from orchestrator.train.optim import GroupSpec, build_optimizer, lr_at
+from orchestrator.train.precision import autocast, resolve_device, resolve_precision
+
+log = logging.getLogger(__name__)
+
+LOSS_TERMS = ("total", "infonce", "euc", "hyp", "angle")
+
+EpochCallback = Callable[[int, Mapping[str, float]], None]
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the message names the step and every loss term."""
+
+
+# ------------------------------------------------------------------ the loop
+
+
+@dataclass
+class TrainResult:
+    metrics: dict[str, float]  # the selected epoch's "val/..." and "best_epoch"
+    best_epoch: int
+    epochs_done: int
+    best_checkpoint: Path  # run_dir/best.pt: the model the runner evaluates on the test split
+    stop_reason: str | None = None  # "max_minutes" when the budget ended training
+    history: list[dict[str, float]] = field(default_factory=list)  # val metrics per epoch, epoch 0 first
+
+
+@contextmanager
+def _progress(quiet: bool) -> Iterator[Progress]:
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+        transient=False,
+    )
+    with progress:
+        yield progress
+
+
+def train(
+    cfg: RunConfig,
+    *,
+    datasets: Any,
+    run_dir: Path,
+    tracker: RunTracker | None = None,
+    epoch_callback: EpochCallback | None = None,
+    quiet: bool = True,
+    device: str | None = None,
+) -> TrainResult:
+    """Train one run; resumes from run_dir/last.pt when it exists. Raises TrainingDiverged on NaN/inf."""
+    tracker = tracker or NullTracker()
+    dev = resolve_device(device)
+    precision = resolve_precision(cfg.train.precision, device=dev)
+    tc = cfg.train
+    run_dir.mkdir(parents=True, exist_ok=True)
+    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    select_key = f"val/{cfg.eval.select_metric}"
+
+    seed_everything(tc.seed)
+    model = build_model(cfg.model).to(dev)  # initial weights are a function of the seed
+    loss_fn = build_loss(cfg.loss).to(dev)
+    optimizer, specs = build_optimizer(model=model, loss=loss_fn, train=tc)
+    n_batches = len(datasets.train) // tc.batch_size  # drop_last: InfoNCE needs >= 2 pairs per batch
+    if n_batches == 0:
+        raise ValueError(f"train split has {len(datasets.train)} pairs, fewer than train.batch_size={tc.batch_size}")
+    steps_per_epoch = math.ceil(n_batches / tc.grad_accum)
+    total_steps, warmup_steps = tc.epochs * steps_per_epoch, tc.warmup_epochs * steps_per_epoch
+
+    start_epoch, step = 0, 0
+    best_metric, best_epoch = -math.inf, 0
+    history: list[dict[str, float]] = []
+    elapsed_before = 0.0
+    if last_path.is_file():
+        ckpt = load_checkpoint(last_path)
+        model.load_state_dict(ckpt["model"])
+        loss_fn.load_state_dict(ckpt["loss"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start_epoch, step = int(ckpt["epoch"]), int(ckpt["schedule"]["step"])
+        best_metric, best_epoch = float(ckpt["best_metric"]), int(ckpt["best_epoch"])
+        history = [dict(h) for h in ckpt["history"]]
+        elapsed_before = float(ckpt.get("elapsed_s", 0.0))
+        set_rng_state(ckpt["rng"])
+        log.info("resuming from %s at epoch %d (step %d)", last_path, start_epoch, step)
+
+    def checkpoint(epoch: int) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT, "config": cfg.model_dump(mode="json"), "config_hash": config_hash(cfg),
+            "model": model.state_dict(), "loss": loss_fn.state_dict(), "optimizer": optimizer.state_dict(),
+            "schedule": {"step": step, "steps_per_epoch": steps_per_epoch, "total_steps": total_steps},
+            "epoch": epoch, "rng": rng_state(), "best_metric": best_metric, "best_epoch": best_epoch,
+            "history": history, "mlflow_run_id": tracker.run_id, "elapsed_s": elapsed_before + time.monotonic() - t0,
+        }
+
+    def validate(epoch: int) -> dict[str, float]:
+        nonlocal best_metric, best_epoch
+        res = evaluate_model(model=model, split=datasets.val, cfg=cfg, device=dev, precision=precision)
+        metrics = prefixed(res.metrics, "val")
+        history.append(metrics)
+        value = metrics.get(select_key)
+        if value is None:
+            raise ValueError(f"eval.select_metric={cfg.eval.select_metric!r} is not a validation metric "
+                             f"(have {', '.join(sorted(k[4:] for k in metrics))})")
+        if epoch == 0 or value > best_metric:  # strict: the earliest epoch wins ties
+            best_metric, best_epoch = value, epoch
+            save_atomic({"format": CHECKPOINT_FORMAT, "config": cfg.model_dump(mode="json"), "epoch": epoch,
+                         "model": model.state_dict(), "metrics": metrics, "mlflow_run_id": tracker.run_id}, best_path)
+        return metrics
+
+    t0 = time.monotonic()
+    stop_reason = None
+    with _progress(quiet) as progress:
+        epoch_task = progress.add_task("epochs", total=tc.epochs, completed=start_epoch, info="")
+        if start_epoch == 0 and not history:
+            metrics = validate(0)
+            tracker.log_metrics(metrics, step=0)
+            tracker.flush()
+            _epoch_line(0, metrics, quiet=quiet)
+            if epoch_callback:
+                epoch_callback(0, metrics)
+            save_atomic(checkpoint(0), last_path)
+        last_epoch_s = 0.0
+        for epoch in range(start_epoch + 1, tc.epochs + 1):
+            # The budget is kept, not just noticed: an epoch that would end past it (judged by the
+            # previous epoch's duration) is not started.
+            if tc.max_minutes is not None and (elapsed_before + time.monotonic() - t0 + last_epoch_s
+                                               > tc.max_minutes * 60):
+                stop_reason = "max_minutes"
+                log.info("time budget of %.1f min reached: stopping after epoch %d", tc.max_minutes, epoch - 1)
+                break
+            t_epoch = time.monotonic()
+            step = _train_epoch(
+                model=model, loss_fn=loss_fn, optimizer=optimizer, specs=specs, cfg=cfg, datasets=datasets,
+                epoch=epoch, step=step, n_batches=n_batches, warmup_steps=warmup_steps, total_steps=total_steps,
+                device=dev, precision=precision, tracker=tracker, progress=progress,
+            )
+            train_time = time.monotonic() - t_epoch
+            metrics = validate(epoch)
+            tracker.log_metrics({**metrics, "train/epoch_time_s": train_time,
+                                 "train/eval_time_s": time.monotonic() - t_epoch - train_time}, step=epoch)
+            tracker.flush()
+            progress.update(epoch_task, completed=epoch, info=f"{select_key} {metrics[select_key]:.3f}")
+            _epoch_line(epoch, metrics, quiet=quiet)
+            save_atomic(checkpoint(epoch), last_path)
+            last_epoch_s = time.monotonic() - t_epoch
+            if epoch_callback:
+                epoch_callback(epoch, metrics)
+
+    epochs_done = int(load_checkpoint(last_path)["epoch"])
+    best = load_weights(best_path)
+    final = {**dict(best["metrics"]), "best_epoch": float(best_epoch)}
+    return TrainResult(metrics=final, best_epoch=best_epoch, epochs_done=epochs_done, best_checkpoint=best_path,
+                       stop_reason=stop_reason, history=history)
+
+
+def _epoch_line(epoch: int, metrics: Mapping[str, float], *, quiet: bool) -> None:
+    parts = [f"{k[4:]} {metrics[k]:.3f}" for k in ("val/recall@1", "val/recall@5", "val/recall@20", "val/max_f1")
+             if k in metrics]
+    (log.debug if quiet else log.info)("epoch %d: %s", epoch, ", ".join(parts))
+
+
+def _train_epoch(
+    *, model: SaliencyI2PLoc, loss_fn: I2PLoss, optimizer: torch.optim.Optimizer, specs: list[GroupSpec],
+    cfg: RunConfig, datasets: Any, epoch: int, step: int, n_batches: int, warmup_steps: int, total_steps: int,
+    device: torch.device, precision: str, tracker: RunTracker, progress: Progress,
+) -> int:
+    tc = cfg.train
+    model.train()
+    # The order of epoch e depends only on (seed, e): resuming at an epoch boundary sees the same batches.
+    loader = make_loader(datasets.train, batch_size=tc.batch_size, shuffle=True, seed=tc.seed * 100_003 + epoch,
+                     workers=cfg.data.workers, drop_last=True)
+    task = progress.add_task(f"epoch {epoch}", total=n_batches, info="")
+    sums = dict.fromkeys(LOSS_TERMS, 0.0)
+    seen = 0
+    t_log = t_start = time.monotonic()
+    samples_since = 0
+    optimizer.zero_grad(set_to_none=True)
+    for i, batch in enumerate(loader):
+        in_step = i % tc.grad_accum
+        if in_step == 0:
+            for group, spec in zip(optimizer.param_groups, specs, strict=True):
+                group["lr"] = lr_at(step=step, base_lr=spec.lr, warmup_steps=warmup_steps, total_steps=total_steps,
+                                    warmup_start_lr=tc.warmup_start_lr, min_lr=tc.min_lr)
+        with autocast(device, precision):
+            img, pc = model(batch["image"].to(device), batch["neighborhoods"].to(device), batch["centers"].to(device))
+        # The loss in fp32: the relation terms and the softmax are sensitive to bf16 rounding.
+        terms = loss_fn(img.descriptor.float(), pc.descriptor.float())
+        total = terms["total"]
+        if not torch.isfinite(total):
+            values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
+            raise TrainingDiverged(f"non-finite loss at epoch {epoch}, optimiser step {step} "
+                                   f"(micro-batch {i}): {values}")
+        (total / tc.grad_accum).backward()
+        bs = batch["image"].shape[0]
+        for k in LOSS_TERMS:
+            sums[k] += float(terms[k].detach()) * bs
+        seen += bs
+        samples_since += bs
+        last_in_epoch = i == n_batches - 1
+        if in_step == tc.grad_accum - 1 or last_in_epoch:
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            if step % tc.log_every == 0 or last_in_epoch:
+                now = time.monotonic()
+                rate = samples_since / max(now - t_log, 1e-9)
+                metrics = {f"train/{'loss' if k == 'total' else k}": float(terms[k].detach()) for k in LOSS_TERMS}
+                metrics.update({f"train/lr_{g['name']}": g["lr"] for g in optimizer.param_groups})
+                metrics["train/samples_per_s"] = rate
+                if loss_fn.log_temperature is not None:
+                    metrics["train/temperature"] = float(loss_fn.temperature)
+                tracker.log_metrics(metrics, step=step)
+                t_log, samples_since = now, 0
+        rate_now = seen / max(time.monotonic() - t_start, 1e-9)
+        progress.update(task, advance=1, info=f"loss {sums['total'] / max(seen, 1):.4f}  {rate_now:.1f} samples/s")
+        if last_in_epoch:
+            break
+    progress.remove_task(task)
+    tracker.log_metrics({"train/epoch_loss": sums["total"] / max(seen, 1)}, step=step)
+    return step
