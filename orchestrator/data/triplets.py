@@ -1,0 +1,97 @@
+"""Triplet tuples for AE-Spherical's loss (METHOD.md section 8): query, positive, negatives.
+
+`sample_triplets` is the pure sampler: for every query frame one positive among the other
+frames within `positive_radius` (planar metres, inclusive) and `negatives` frames beyond
+`negative_radius` (strictly), drawn without replacement. The draw is a function of (seed,
+epoch) alone, so each epoch gets fresh tuples (the released code drew them once) and a rerun
+gets the same ones. Frames with no positive or too few negatives are not queries.
+
+`TripletTuples` serves those tuples from the pair dataset: item i stacks the pair items of its
+query, positive and negatives along a new leading axis, (2 + negatives, ...) per key.
+`set_epoch` redraws; the training loop calls it before each epoch's loader is built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from torch.utils.data import Dataset
+
+POSITIVE_RADIUS = 20.0
+NEGATIVE_RADIUS = 40.0
+NEGATIVES = 5
+
+
+@dataclass(frozen=True)
+class Triplets:
+    queries: NDArray[np.int64]  # (Q,) frame indices that have a positive and enough negatives
+    positives: NDArray[np.int64]  # (Q,)
+    negatives: NDArray[np.int64]  # (Q, negatives)
+
+
+def eligible_queries(positions: NDArray[np.floating], *, positive_radius: float = POSITIVE_RADIUS,
+                     negative_radius: float = NEGATIVE_RADIUS, negatives: int = NEGATIVES
+                     ) -> tuple[NDArray[np.int64], list[NDArray[np.int64]]]:
+    """(frames that can be queries, each one's candidate positives): independent of any seed."""
+    xy = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    n = len(xy)
+    if not 0 < positive_radius <= negative_radius:
+        raise ValueError(f"need 0 < positive_radius <= negative_radius, got {positive_radius=} {negative_radius=}")
+    tree = cKDTree(xy)
+    near = tree.query_ball_point(xy, r=positive_radius)
+    not_far = tree.query_ball_point(xy, r=negative_radius)  # inclusive: these can never be negatives
+    queries, candidates = [], []
+    for i in range(n):
+        pos = np.array(sorted(j for j in near[i] if j != i), dtype=np.int64)
+        if pos.size and n - len(not_far[i]) >= negatives:
+            queries.append(i)
+            candidates.append(pos)
+    return np.array(queries, dtype=np.int64), candidates
+
+
+def sample_triplets(positions: NDArray[np.floating], *, seed: int, epoch: int,
+                    positive_radius: float = POSITIVE_RADIUS, negative_radius: float = NEGATIVE_RADIUS,
+                    negatives: int = NEGATIVES) -> Triplets:
+    """One (positive, negatives) draw per eligible query for this (seed, epoch)."""
+    xy = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    queries, candidates = eligible_queries(xy, positive_radius=positive_radius, negative_radius=negative_radius,
+                                           negatives=negatives)
+    rng = np.random.default_rng([seed, epoch])
+    pos = np.empty(len(queries), dtype=np.int64)
+    neg = np.empty((len(queries), negatives), dtype=np.int64)
+    for row, (q, cands) in enumerate(zip(queries, candidates, strict=True)):
+        pos[row] = cands[rng.integers(len(cands))]
+        far = np.flatnonzero(np.linalg.norm(xy - xy[q], axis=1) > negative_radius)
+        neg[row] = rng.choice(far, size=negatives, replace=False)
+    return Triplets(queries=queries, positives=pos, negatives=neg)
+
+
+class TripletTuples(Dataset):
+    """Tuples of a pair dataset (items {"image", "neighborhoods", "centers", ...}, `.positions`)."""
+
+    def __init__(self, *, pairs: Dataset, seed: int, positive_radius: float = POSITIVE_RADIUS,
+                 negative_radius: float = NEGATIVE_RADIUS, negatives: int = NEGATIVES) -> None:
+        self.pairs = pairs
+        self.seed = seed
+        self.kwargs = dict(positive_radius=positive_radius, negative_radius=negative_radius, negatives=negatives)
+        self.tuple_size = 2 + negatives
+        self.set_epoch(0)
+        if len(self.triplets.queries) == 0:
+            raise ValueError(f"no train frame has a positive within {positive_radius} m and {negatives} negatives "
+                             f"beyond {negative_radius} m: the triplet loss cannot train on this split")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.triplets = sample_triplets(self.pairs.positions, seed=self.seed, epoch=epoch, **self.kwargs)
+
+    def __len__(self) -> int:
+        return len(self.triplets.queries)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        t = self.triplets
+        frames = [int(t.queries[index]), int(t.positives[index]), *(int(j) for j in t.negatives[index])]
+        items = [self.pairs[j] for j in frames]
+        return {k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in items[0]}
