@@ -10,8 +10,6 @@ H x W x 3 floats in [0, 1]; bird's-eye views take x/y in metres of the submap fr
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -24,6 +22,8 @@ from matplotlib import colormaps  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure, SubplotParams  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from orchestrator.util import atomic_write  # noqa: E402
 
 HIT_COLOR = "tab:green"  # a retrieved submap within the positive radius
 MISS_COLOR = "tab:red"
@@ -58,20 +58,10 @@ def _figure(
 
 
 def save_png(fig: Figure, path: Path) -> Path:
-    """Write `fig` as PNG to `path` atomically (temp file in the same folder + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".png", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            # zlib level 1: half the encoding time of the default 6 for ~25% bigger files (measured on a run's PNGs)
-            fig.savefig(fh, format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a plot is for everyone who can read the run
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write `fig` as PNG to `path` atomically (orchestrator.util.atomic_write)."""
+    # zlib level 1: half the encoding time of the default 6 for ~25% bigger files (measured on a run's PNGs)
+    return atomic_write(Path(path), lambda fh: fig.savefig(fh, format="png", dpi=DPI,
+                                                           pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL}))
 
 
 # --------------------------------------------------------------------------- per run: metrics

@@ -18,11 +18,12 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+
+from orchestrator.util import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -83,18 +84,11 @@ class GroupCache:
     def store(self, key: str, indices: NDArray[np.integer]) -> None:
         if not self._writable:
             return
-        path = self.path_for(key)
-        tmp_name = None
+        arr = np.ascontiguousarray(indices, dtype=np.int32)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{key}.", suffix=".tmp", delete=False) as fh:
-                tmp_name = fh.name
-                np.save(fh, np.ascontiguousarray(indices, dtype=np.int32), allow_pickle=False)
-            os.replace(tmp_name, path)
+            atomic_write(self.path_for(key), lambda fh: np.save(fh, arr, allow_pickle=False))
             self.writes += 1
         except OSError as err:
             # A read-only dataset still trains, only without the speed-up: say so once.
             self._writable = False
             log.warning("grouping cache %s not writable (%s); continuing without caching", self.directory, err)
-            if tmp_name is not None:
-                Path(tmp_name).unlink(missing_ok=True)

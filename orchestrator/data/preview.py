@@ -8,8 +8,6 @@ database frames that count as its positives (planar distance <= radius).
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -21,6 +19,7 @@ import numpy as np  # noqa: E402
 from orchestrator.data.format import open_dataset, read_submap  # noqa: E402
 from orchestrator.data.kitti360 import read_image  # noqa: E402
 from orchestrator.errors import DataError  # noqa: E402
+from orchestrator.util import atomic_write  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -102,16 +101,8 @@ def render_preview(
     fig.tight_layout()
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png")
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; a picture is for everyone to look at
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        atomic_write(out, lambda fh: fig.savefig(fh, format="png"))
     finally:
         plt.close(fig)
     log.info("preview of %s frame %d written to %s", sequence, rec.frame, out)

@@ -10,13 +10,12 @@ Conventions: T_a<-b is a 4x4 matrix with p_a = T_a<-b . p_b.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from orchestrator.data.camera import MeiCamera
+from orchestrator.util import atomic_write
 
 
 def _rigid(rows: list[float]) -> np.ndarray:
@@ -139,19 +138,6 @@ def mei_yaml_text(*, name: str, cam: MeiCamera) -> str:
     )
 
 
-def write_text_atomic(*, path: Path, text: str) -> None:
-    """Write via a temp file in the same folder and os.replace, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_calibration(*, folder: Path, fisheyes: dict[str, MeiCamera] | None = None) -> list[Path]:
     """Write KITTI-360's calibration/ folder (real numbers; `fisheyes` overrides the yaml intrinsics,
     e.g. a downscaled render). Returns the written paths."""
@@ -165,7 +151,7 @@ def write_calibration(*, folder: Path, fisheyes: dict[str, MeiCamera] | None = N
     }
     out = []
     for name, text in files.items():
-        write_text_atomic(path=folder / name, text=text)
+        atomic_write(folder / name, text)
         out.append(folder / name)
     return out
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from orchestrator import tracking
 from orchestrator.config import RunConfig, config_hash
+from orchestrator.util import atomic_write
 
 FAIL_TEMPERATURE = 0.123  # a config with this loss.temperature fails (the tests' failing row)
 QUERIES = 60
@@ -90,6 +91,4 @@ def _append(path: Path, line: str) -> None:
 
 
 def _write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, text)

@@ -20,8 +20,8 @@ from orchestrator import queue as q
 from orchestrator import tracking
 from orchestrator import workers as w
 from orchestrator.errors import UserError
-from orchestrator.storage import StorageError, open_storage
 from orchestrator.launch import run_study
+from orchestrator.storage import StorageError, open_storage
 from orchestrator.study import load_study
 
 HERE = Path(__file__).resolve().parent

@@ -22,6 +22,7 @@ from orchestrator import tracking
 from orchestrator.config import RunConfig, config_hash
 from orchestrator.errors import StopRun
 from orchestrator.runner import RunOutcome
+from orchestrator.util import atomic_write
 
 LOGGED = "val/recall@1"
 
@@ -93,6 +94,4 @@ def quick_run(
 
 
 def _write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, text)
