@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator.config import RunConfig, config_hash, config_to_yaml, flatten_config
 from orchestrator.data.datasets import build_datasets
@@ -43,10 +44,10 @@ from orchestrator.train import (
 
 log = logging.getLogger(__name__)
 
-RUN_DIR_TAG = "i2ploc.run_dir"
+RUN_DIR_TAG = T.RUN_DIR
 BEST_CHECKPOINT_ARTIFACT = "checkpoints/best.pt"
-EVALUATED_RUN_TAG = "i2ploc.evaluated_run"  # on an evaluation run: the training run it evaluated
-DIAGNOSTICS_ERROR_TAG = "i2ploc.diagnostics_error"  # why some diagnostic plots are missing
+EVALUATED_RUN_TAG = T.EVALUATED_RUN  # on an evaluation run: the training run it evaluated
+DIAGNOSTICS_ERROR_TAG = T.DIAGNOSTICS_ERROR  # why some diagnostic plots are missing
 PLOTS_ARTIFACT_DIR = "plots"
 DIAGNOSTIC_EXAMPLES = 3  # test queries shown with saliency, clusters and top-5 retrieval
 
@@ -138,8 +139,8 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
 
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     precision = resolve_precision(cfg.train.precision, device=torch.device(dev))
-    all_tags = {"i2ploc.config_hash": config_hash(cfg), "i2ploc.preset": cfg.preset, RUN_DIR_TAG: str(run_dir.resolve()),
-                "i2ploc.kind": "train", **(tags or {})}
+    all_tags = {T.CONFIG_HASH: config_hash(cfg), T.PRESET: cfg.preset, RUN_DIR_TAG: str(run_dir.resolve()),
+                T.KIND: T.TRAIN_KIND, **(tags or {})}
     tracker = tracking.start_run(experiment=experiment, run_name=run_name, tags=all_tags, parent_run_id=parent_run_id)
     log_dataset(tracker, cfg, context="train")
     name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
@@ -313,8 +314,8 @@ def evaluate_checkpoint(
     enc = encode_normalised(model=model, split=eval_split, cfg=cfg, device=dev, precision=precision)
     result = evaluate_encoded(enc=enc, cfg=cfg)
     metrics = {f"{split}/{k}": float(v) for k, v in result.metrics.items()}
-    tags = {"i2ploc.kind": "eval", "i2ploc.checkpoint": str(Path(checkpoint).resolve()), "i2ploc.split": split,
-            "i2ploc.config_hash": config_hash(cfg), "i2ploc.data": cfg.data.path}
+    tags = {T.KIND: T.EVAL_KIND, T.CHECKPOINT: str(Path(checkpoint).resolve()), T.SPLIT: split,
+            T.CONFIG_HASH: config_hash(cfg), T.DATA: cfg.data.path}
     if train_run_id:
         tags[EVALUATED_RUN_TAG] = train_run_id
     tracker = tracking.start_run(experiment=experiment, run_name=f"eval-{split}-{Path(checkpoint).stem}", tags=tags)
