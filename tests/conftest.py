@@ -16,7 +16,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 KITTI360_SAMPLE = SHARED / "data" / "kitti360-sample"
-PARITY = SHARED / "data" / "parity"
+PARITY = REPO / "tests" / "data"  # the released code's loss values, copied from shared/data/parity
 
 PG_BIN_DIRS = ("/usr/lib/postgresql/15/bin", "/usr/lib/postgresql/16/bin", "/usr/lib/postgresql/17/bin")
 
@@ -92,7 +92,7 @@ def kitti360_sample() -> Path:
 
 @pytest.fixture
 def parity_data() -> Path:
+    # Part of the suite (tests/data/README.md): a missing file is a failure, not a skip.
     path = PARITY / "relation_losses.npz"
-    if not path.is_file():
-        pytest.skip(f"parity vectors not found at {path} (they live beside the repo in shared/)")
+    assert path.is_file(), f"parity vectors missing at {path}"
     return path
