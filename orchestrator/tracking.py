@@ -12,6 +12,7 @@ Step metrics are buffered and written with one `MlflowClient.log_batch` call per
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import platform
 import re
@@ -398,9 +399,11 @@ def _quote(value: str) -> str:
 
 
 # ---------------------------------------------------------------- experiments and run context
-# What the MLflow 3 UI reads to present an experiment and its runs: without the kind tag it opens
-# an experiment in its GenAI mode; runs made with MlflowClient.create_run lack the user / source /
-# commit tags that the fluent API adds, which leaves "Created by" and "Source" empty.
+# What the MLflow 3 UI reads to present an experiment and its runs. The kind tag says "model
+# training" to MLflow's tools (the assistant, UIs that read it); the 3.18 UI itself follows its
+# sidebar switch, which our links set (experiment_page below). Runs made with
+# MlflowClient.create_run lack the user / source / commit tags that the fluent API adds, which
+# leaves "Created by" and "Source" empty: run_context_tags adds them.
 
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 TRAINING_EXPERIMENT = "custom_model_development"  # the UI's "model training" experiment kind
@@ -514,8 +517,6 @@ def log_dataset(tracker: RunTracker, *, name: str, path: Path, digest: str, cont
     """Record the dataset a run read as an MLflow dataset input (the UI's Dataset column / run page)."""
     if not isinstance(tracker, Tracker):
         return  # tracking off
-    import json
-
     from mlflow.data.dataset_source_registry import resolve_dataset_source
     from mlflow.entities import Dataset, DatasetInput, InputTag
     from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
@@ -539,3 +540,23 @@ def run_datasets(run_id: str, *, uri: str | None = None) -> list[dict[str, str]]
                     "context": tags.get("mlflow.data.context", ""), "profile": item.dataset.profile or ""})
     return out
 
+
+
+# ---------------------------------------------------------------- links into the MLflow UI
+# MLflow 3.18's UI takes an experiment's view (GenAI or model training) from its sidebar switch,
+# remembered in the browser and GenAI by default, not from the experiment's kind tag: a link with
+# `workflowType=machine_learning` opens the runs table of the model-training view directly.
+ML_VIEW = "workflowType=machine_learning"
+
+
+def experiment_page(base_url: str, experiment_id: str) -> str:
+    return f"{base_url.rstrip('/')}/#/experiments/{experiment_id}/runs?{ML_VIEW}"
+
+
+def run_page(base_url: str, experiment_id: str, run_id: str) -> str:
+    return f"{base_url.rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}?{ML_VIEW}"
+
+
+def compare_page(base_url: str, experiment_id: str, run_ids: list[str]) -> str:
+    runs = urllib.parse.quote(json.dumps(list(run_ids)))
+    return f"{base_url.rstrip('/')}/#/compare-runs?runs={runs}&experiments={urllib.parse.quote(json.dumps([experiment_id]))}&{ML_VIEW}"

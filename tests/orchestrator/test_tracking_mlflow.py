@@ -188,3 +188,12 @@ def test_training_run_logs_best_at_its_epoch_and_the_dataset(tmp_path_factory: p
     assert tags["mlflow.user"] and tags["mlflow.source.git.commit"] and tags["mlflow.source.name"]
     kind = tracking.client(uri).get_experiment_by_name("test-lineage").tags["mlflow.experimentKind"]
     assert kind == "custom_model_development"
+
+
+def test_ui_links_open_the_model_training_view() -> None:
+    assert tracking.experiment_page("http://127.0.0.1:5000/", "3") == (
+        "http://127.0.0.1:5000/#/experiments/3/runs?workflowType=machine_learning")
+    assert tracking.run_page("http://h:1", "3", "abc") == "http://h:1/#/experiments/3/runs/abc?workflowType=machine_learning"
+    url = tracking.compare_page("http://h:1", "3", ["a", "b"])
+    assert url.startswith("http://h:1/#/compare-runs?runs=%5B%22a%22%2C%20%22b%22%5D&experiments=%5B%223%22%5D")
+    assert url.endswith("&workflowType=machine_learning")
