@@ -35,6 +35,13 @@ class DataConfig(Strict):
     train_sequences: tuple[str, ...] | None = None  # None: as listed in the dataset's own split file
     val_sequences: tuple[str, ...] | None = None
     test_sequences: tuple[str, ...] | None = None
+    # Training pairs: every frame of the train sequences, or only their 3 m query frames (about 1/4;
+    # the paper's ablations, Tab. 4 and 5, trained so).
+    train_frames: Literal["all", "queries"] = "all"
+    # Stored images whose aspect ratio differs from model.image_size by more than 1% are an error
+    # unless this says how to fit them: stretch (resize both axes), pad (fit inside, pad with the
+    # normalisation mean, i.e. zeros after normalising), crop (fill, cut the centre).
+    resize: Literal["error", "stretch", "pad", "crop"] = "error"
 
 
 class TrainConfig(Strict):
@@ -55,12 +62,18 @@ class TrainConfig(Strict):
     seed: int = 0
     max_minutes: float | None = Field(None, gt=0)  # wall-clock budget: no epoch starts that would end past it
     log_every: int = Field(10, ge=1)  # optimiser steps between step-metric batches
+    # torch + BLAS/OpenMP threads of the run; results differ across thread counts (float sums are
+    # reordered), so setting it pins them. None: whatever the process has (its workers' setting).
+    threads: int | None = Field(None, ge=1)
 
 
 class EvalConfig(Strict):
     positive_radius: float = Field(20.0, gt=0)  # metres, planar, inclusive
     recall_at: tuple[int, ...] = (1, 5, 10, 15, 20)
     no_positive: Literal["exclude", "fail"] = "exclude"  # queries without positive: excluded / failures
+    # max F1: the paper's definition (top-1 judged alone, accept when similarity > threshold) or the
+    # place-recognition convention (a rejected query with any positive is a miss); orchestrator/evaluate.py
+    f1: Literal["paper", "place_recognition"] = "paper"
     batch_size: int = Field(16, ge=1)
     select_metric: str = "recall@1"  # validation metric that picks the best checkpoint
     # All per-run diagnostic PNGs (saliency, clusters, retrieval examples, t-SNE) at the end of a run;
@@ -170,7 +183,10 @@ def parse_set_options(items: Iterable[str]) -> dict[str, Any]:
 
 def config_hash(cfg: RunConfig) -> str:
     """Stable 12-hex-digit identity of a resolved config (canonical JSON, sorted keys)."""
-    blob = json.dumps(cfg.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    dumped = cfg.model_dump(mode="json")
+    if dumped["train"]["threads"] is None:  # unset: hashes stay those of configs from before the key
+        del dumped["train"]["threads"]
+    blob = json.dumps(dumped, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 

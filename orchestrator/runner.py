@@ -31,10 +31,12 @@ from orchestrator.errors import StopRun, UserError
 from orchestrator.evaluate import EvalResult
 from orchestrator.train import (
     TrainingDiverged,
+    apply_threads,
     encode_normalised,
     evaluate_encoded,
     load_checkpoint,
     load_weights,
+    numerics_tags,
     prefixed,
     read_run_id,
     resolve_device,
@@ -81,6 +83,7 @@ def execute_run(
     """
     t0 = time.monotonic()
     run_dir = Path(run_dir)
+    apply_threads(cfg.train.threads)  # before the provenance tags record them
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
     tracker = _open_tracker(cfg, run_dir=run_dir, experiment=experiment, run_name=run_name, tags=tags,
                             parent_run_id=parent_run_id, enabled=tracking_enabled, device=device)
@@ -135,17 +138,16 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
     if previous and tracking.get_run(previous) is not None:
         log.info("continuing MLflow run %s", previous)
         return tracking.reopen_run(run_id=previous)
-    import torch  # the device name for provenance; torch is loaded by train anyway
-
-    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    precision = resolve_precision(cfg.train.precision, device=torch.device(dev))
+    dev = resolve_device(device)
+    precision = resolve_precision(cfg.train.precision, device=dev)
     all_tags = {T.CONFIG_HASH: config_hash(cfg), T.PRESET: cfg.preset, RUN_DIR_TAG: str(run_dir.resolve()),
                 T.KIND: T.TRAIN_KIND, **(tags or {})}
     tracker = tracking.start_run(experiment=experiment, run_name=run_name, tags=all_tags, parent_run_id=parent_run_id)
     log_dataset(tracker, cfg, context="train")
-    name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
+    numerics = numerics_tags(device=dev, precision=precision)
     tracking.log_provenance(tracker, params=flatten_config(cfg), config_yaml=config_to_yaml(cfg),
-                            config_hash=config_hash(cfg), device=f"{dev} ({name}, {precision})")
+                            config_hash=config_hash(cfg), device=numerics[T.DEVICE])
+    tracker.set_tags(numerics)  # threads, BLAS pools, device, precision: what the numbers depend on
     return tracker
 
 

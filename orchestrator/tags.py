@@ -36,6 +36,9 @@ STORAGE = "i2ploc.storage"  # the queue storage kind of a launch: journal / rdb
 WORKERS = "i2ploc.workers"
 # Numerics provenance: seeds of one report row that differ in these are marked (results differ).
 TORCH_THREADS = "i2ploc.torch_threads"
+TORCH_INTEROP_THREADS = "i2ploc.torch_interop_threads"
+BLAS_THREADS = "i2ploc.blas_threads"  # threadpoolctl: "<api>:<library>=<threads>" per loaded pool, ";"-joined
+THREAD_ENV = "i2ploc.thread_env"  # OMP/MKL/OPENBLAS_NUM_THREADS as the process saw them ("-" = unset)
 PRECISION = "i2ploc.precision"
 PRETRAINED = "i2ploc.pretrained"  # "none" when a preset that expects pretrained weights ran without
 MAX_F1_DEFINITION = "i2ploc.max_f1_definition"  # "paper" | "retrieval": which max F1 the run's numbers are

@@ -59,7 +59,12 @@ def encode_split(*, model: SaliencyI2PLoc, split: Any, batch_size: int, device: 
             out["pc_pos"].append(batch["position"].double().numpy())
     finally:
         model.train(was_training)
-    return {k: np.concatenate(v) if v else np.zeros((0, 2)) for k, v in out.items()}
+    enc = {k: np.concatenate(v) if v else np.zeros((0, 2)) for k, v in out.items()}
+    # Sequence of each item (loaders keep the dataset order): evaluation matches within a sequence.
+    for key, items in (("img_seq", split.queries), ("pc_seq", split.database)):
+        if getattr(items, "sequences", None) is not None:
+            enc[key] = np.asarray(items.sequences)
+    return enc
 
 
 def encode_normalised(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
@@ -77,7 +82,8 @@ def evaluate_encoded(*, enc: Mapping[str, np.ndarray], cfg: RunConfig) -> evalua
     return evaluate.evaluate_split(image_descriptors=enc["img"], image_positions=enc["img_pos"],
                                    point_descriptors=enc["pc"], point_positions=enc["pc_pos"],
                                    radius=cfg.eval.positive_radius, recall_ns=cfg.eval.recall_at,
-                                   no_positive=cfg.eval.no_positive)
+                                   no_positive=cfg.eval.no_positive, f1=cfg.eval.f1,
+                                   image_groups=enc.get("img_seq"), point_groups=enc.get("pc_seq"))
 
 
 def evaluate_model(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str

@@ -45,6 +45,7 @@ from orchestrator.train.checkpoint import (
     set_rng_state,
 )
 from orchestrator.train.encode import evaluate_model, make_loader, prefixed
+from orchestrator.train.numerics import apply_threads
 from orchestrator.train.optim import GroupSpec, build_optimizer, lr_at
 from orchestrator.train.precision import autocast, resolve_device, resolve_precision
 
@@ -102,6 +103,7 @@ def train(
 ) -> TrainResult:
     """Train one run; resumes from run_dir/last.pt when it exists. Raises TrainingDiverged on NaN/inf."""
     tracker = tracker or NullTracker()
+    apply_threads(cfg.train.threads)
     dev = resolve_device(device)
     precision = resolve_precision(cfg.train.precision, device=dev)
     tc = cfg.train
@@ -113,9 +115,10 @@ def train(
     model = build_model(cfg.model).to(dev)  # initial weights are a function of the seed
     loss_fn = build_loss(cfg.loss).to(dev)
     optimizer, specs = build_optimizer(model=model, loss=loss_fn, train=tc)
-    n_batches = len(datasets.train) // tc.batch_size  # drop_last: InfoNCE needs >= 2 pairs per batch
+    train_set = train_items(datasets.train, cfg=cfg)
+    n_batches = len(train_set) // tc.batch_size  # drop_last: InfoNCE needs >= 2 pairs per batch
     if n_batches == 0:
-        raise ValueError(f"train split has {len(datasets.train)} pairs, fewer than train.batch_size={tc.batch_size}")
+        raise ValueError(f"train split has {len(train_set)} training items, fewer than train.batch_size={tc.batch_size}")
     steps_per_epoch = math.ceil(n_batches / tc.grad_accum)
     total_steps, warmup_steps = tc.epochs * steps_per_epoch, tc.warmup_epochs * steps_per_epoch
 
@@ -182,7 +185,7 @@ def train(
                 break
             t_epoch = time.monotonic()
             step = _train_epoch(
-                model=model, loss_fn=loss_fn, optimizer=optimizer, specs=specs, cfg=cfg, datasets=datasets,
+                model=model, loss_fn=loss_fn, optimizer=optimizer, specs=specs, cfg=cfg, train_set=train_set,
                 epoch=epoch, step=step, n_batches=n_batches, warmup_steps=warmup_steps, total_steps=total_steps,
                 device=dev, precision=precision, tracker=tracker, progress=progress,
             )
@@ -205,6 +208,17 @@ def train(
                        stop_reason=stop_reason, history=history)
 
 
+def train_items(pairs: Any, *, cfg: RunConfig) -> Any:
+    """What the loop trains on: the pairs themselves, or (loss.kind=triplet) tuples drawn from them."""
+    if cfg.loss.kind != "triplet":
+        return pairs
+    from orchestrator.data.triplets import TripletTuples
+
+    lc = cfg.loss
+    return TripletTuples(pairs=pairs, seed=cfg.train.seed, positive_radius=lc.triplet_positive_radius,
+                         negative_radius=lc.triplet_negative_radius, negatives=lc.triplet_negatives)
+
+
 def _epoch_line(epoch: int, metrics: Mapping[str, float], *, quiet: bool) -> None:
     parts = [f"{k[4:]} {metrics[k]:.3f}" for k in ("val/recall@1", "val/recall@5", "val/recall@20", "val/max_f1")
              if k in metrics]
@@ -213,16 +227,19 @@ def _epoch_line(epoch: int, metrics: Mapping[str, float], *, quiet: bool) -> Non
 
 def _train_epoch(
     *, model: SaliencyI2PLoc, loss_fn: I2PLoss, optimizer: torch.optim.Optimizer, specs: list[GroupSpec],
-    cfg: RunConfig, datasets: Any, epoch: int, step: int, n_batches: int, warmup_steps: int, total_steps: int,
+    cfg: RunConfig, train_set: Any, epoch: int, step: int, n_batches: int, warmup_steps: int, total_steps: int,
     device: torch.device, precision: str, tracker: RunTracker, progress: Progress,
 ) -> int:
     tc = cfg.train
     model.train()
     # The order of epoch e depends only on (seed, e): resuming at an epoch boundary sees the same batches.
-    loader = make_loader(datasets.train, batch_size=tc.batch_size, shuffle=True, seed=tc.seed * 100_003 + epoch,
+    if hasattr(train_set, "set_epoch"):
+        train_set.set_epoch(epoch)  # triplet tuples: drawn afresh each epoch, as a function of (seed, epoch)
+    loss_terms = getattr(loss_fn, "terms", LOSS_TERMS)
+    loader = make_loader(train_set, batch_size=tc.batch_size, shuffle=True, seed=tc.seed * 100_003 + epoch,
                      workers=cfg.data.workers, drop_last=True)
     task = progress.add_task(f"epoch {epoch}", total=n_batches, info="")
-    sums = dict.fromkeys(LOSS_TERMS, 0.0)
+    sums = dict.fromkeys(loss_terms, 0.0)
     seen = 0
     t_log = t_start = time.monotonic()
     samples_since = 0
@@ -233,8 +250,11 @@ def _train_epoch(
             for group, spec in zip(optimizer.param_groups, specs, strict=True):
                 group["lr"] = lr_at(step=step, base_lr=spec.lr, warmup_steps=warmup_steps, total_steps=total_steps,
                                     warmup_start_lr=tc.warmup_start_lr, min_lr=tc.min_lr)
+        # Triplet tuples (B, 2 + negatives, ...) go through the model as one flat batch; the loss regroups them.
+        inputs = [batch[k].flatten(0, 1) if batch["image"].ndim == 5 else batch[k]
+                  for k in ("image", "neighborhoods", "centers")]
         with autocast(device, precision):
-            img, pc = model(batch["image"].to(device), batch["neighborhoods"].to(device), batch["centers"].to(device))
+            img, pc = model(*(x.to(device) for x in inputs))
         # The loss in fp32: the relation terms and the softmax are sensitive to bf16 rounding.
         terms = loss_fn(img.descriptor.float(), pc.descriptor.float())
         total = terms["total"]
@@ -244,7 +264,7 @@ def _train_epoch(
                                    f"(micro-batch {i}): {values}")
         (total / tc.grad_accum).backward()
         bs = batch["image"].shape[0]
-        for k in LOSS_TERMS:
+        for k in loss_terms:
             sums[k] += float(terms[k].detach()) * bs
         seen += bs
         samples_since += bs
@@ -256,7 +276,7 @@ def _train_epoch(
             if step % tc.log_every == 0 or last_in_epoch:
                 now = time.monotonic()
                 rate = samples_since / max(now - t_log, 1e-9)
-                metrics = {f"train/{'loss' if k == 'total' else k}": float(terms[k].detach()) for k in LOSS_TERMS}
+                metrics = {f"train/{'loss' if k == 'total' else k}": float(terms[k].detach()) for k in loss_terms}
                 metrics.update({f"train/lr_{g['name']}": g["lr"] for g in optimizer.param_groups})
                 metrics["train/samples_per_s"] = rate
                 if loss_fn.log_temperature is not None:

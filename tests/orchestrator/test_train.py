@@ -149,3 +149,34 @@ def test_learning_rate_warms_up_then_follows_the_cosine():
     assert lr_at(step=10, **kw) == pytest.approx(1e-3)
     assert lr_at(step=60, **kw) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5))
     assert lr_at(step=110, **kw) == pytest.approx(1e-5)
+
+
+@pytest.fixture
+def restore_threads():
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    with threadpool_limits(limits=None):  # leaves every BLAS/OpenMP pool as it was on exit
+        yield
+    torch.set_num_threads(before)
+
+
+def test_train_threads_pins_the_count_and_every_run_records_its_numerics(world: Path, tmp_path: Path,
+                                                                          restore_threads) -> None:
+    from orchestrator import tags
+    from orchestrator.config import config_hash
+
+    cfg = _cfg(world, **{"train.epochs": 1, "train.threads": 1, "eval.diagnostics": False})
+    out = execute_run(cfg, run_dir=tmp_path / "run", experiment="test-train", run_name="threads")
+    assert out.status == "FINISHED", out.error
+    info = tracking.get_run(out.run_id)
+    assert info.tags[tags.TORCH_THREADS] == "1" and torch.get_num_threads() == 1
+    assert info.tags[tags.PRECISION] in ("fp32", "bf16") and info.tags[tags.DEVICE].startswith("cpu")
+    assert "OMP_NUM_THREADS=" in info.tags[tags.THREAD_ENV] and info.tags[tags.TORCH_INTEROP_THREADS].isdigit()
+    # Every loaded BLAS / OpenMP pool is pinned too (numpy's BLAS, torch's OpenMP).
+    pools = info.tags[tags.BLAS_THREADS].split(";")
+    assert pools and all(p.endswith("=1") for p in pools), pools
+    # Set, the key is part of the config's identity; unset, hashes are those from before the key.
+    unset = _cfg(world, **{"train.epochs": 1, "eval.diagnostics": False})
+    assert config_hash(cfg) != config_hash(unset)
+    assert config_hash(unset) == config_hash(_cfg(world, **{"train.epochs": 1, "eval.diagnostics": False}))
