@@ -6,6 +6,14 @@ L2-normalised, so the dot product is the cosine similarity. Ranking is by simila
 by the lower database index. A database item is a positive of a query when their planar distance
 is <= the radius (inclusive).
 
+Max F1 has two definitions (`F1_DEFINITIONS`, see `pr_curve`): the paper's (the default) and the
+place-recognition convention; `max_f1` is reported with its threshold and the definition is logged.
+
+Splits with several sequences (scenes): every query is matched only against the database of its
+own sequence (`query_groups` / `database_groups`), so a sequence's numbers are those it would get
+evaluated alone, the pooled numbers are over the union of those per-query results, and no
+query is ever ranked against another scene's submaps.
+
 Nothing here knows about torch models, files or MLflow: the training loop computes descriptors
 and hands arrays in; the results are plain numbers and per-query arrays.
 """
@@ -14,19 +22,31 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Sequence
-from dataclasses import dataclass
+import re
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_info, threadpool_limits
 
 NoPositivePolicy = Literal["exclude", "fail"]
+F1Definition = Literal["paper", "place_recognition"]
+F1_DEFINITIONS: tuple[str, ...] = ("paper", "place_recognition")
 
-# Elements of the (queries x database) similarity block held at once: 2**24 float32 = 64 MiB.
-# Big enough that the matrix product runs at full speed, small enough for a 1M-item database
-# (16 queries per block) on a laptop.
+# Elements of the (queries x database) similarity block held at once when whole rows are needed
+# (the exact rank of a positive beyond the top k): 2**24 float32 = 64 MiB, 16 queries of a
+# 1M-item database.
 DEFAULT_BLOCK_ELEMENTS = 1 << 24
+# Top-k tiling (benchmarks/bench_eval.py chose them on a 2-core Xeon): a (QUERY_BLOCK x DB_TILE)
+# float32 tile is 16 MiB, the matrix product on it runs near the BLAS peak, and the per-tile
+# bookkeeping (one row maximum, a few argmax passes on the rows that can still improve) is
+# small against the product.
+QUERY_BLOCK = 1024
+DB_TILE = 4096
 
 
 @dataclass(frozen=True)
@@ -106,12 +126,15 @@ def retrieve(
     positives: Sequence[np.ndarray],
     k: int,
     block_elements: int = DEFAULT_BLOCK_ELEMENTS,
+    threads: int | None = None,
 ) -> Retrieval:
     """Rank the database for each query by dot product; keep the top k and the first positive's rank.
 
-    Works block by block over the queries so that a 1,000,000 x 256 database needs only the database
-    itself plus one (block x database) similarity matrix. The rank of the first positive is exact
-    (counted on the same similarity values that rank the top k, so ties are handled consistently).
+    The top k come from `top_k` (tiled, exact, ties to the lower index). The rank of the first
+    positive is exact at any depth: when no positive is among the top k, that query's whole row is
+    computed again (blocks of `block_elements` similarities) and the items ranked before its best
+    positive are counted on those same values (strictly more similar, or equally similar with a
+    lower index).
     """
     q = np.ascontiguousarray(queries, dtype=np.float32)
     db = np.ascontiguousarray(database, dtype=np.float32)
@@ -123,40 +146,137 @@ def retrieve(
     if n_db == 0:
         raise ValueError("the database is empty")
     k = min(k, n_db)
-    top_idx = np.zeros((n_q, k), dtype=np.int64)
-    top_sim = np.zeros((n_q, k), dtype=np.float32)
+    top_idx, top_sim = top_k(queries=q, database=db, k=k, threads=threads)
     first_rank = np.zeros(n_q, dtype=np.int64)
     num_pos = np.array([len(p) for p in positives], dtype=np.int64)
+    beyond = []  # queries whose best-ranked positive is not among the top k
+    for r in range(n_q):
+        pos = positives[r]
+        if len(pos) == 0:
+            continue
+        hit = np.flatnonzero(np.isin(top_idx[r], pos))
+        if len(hit):
+            first_rank[r] = hit[0] + 1  # the top-k order is exact, ties included
+        else:
+            beyond.append(r)
     step = max(1, block_elements // n_db)
-    for start in range(0, n_q, step):
-        stop = min(n_q, start + step)
-        sims = q[start:stop] @ db.T  # (b, N)
-        idx, val = _top_k_stable(sims, k=k)
-        top_idx[start:stop], top_sim[start:stop] = idx, val
-        beyond = []  # rows whose best-ranked positive is not among the top k
-        for r in range(stop - start):
-            pos = positives[start + r]
-            if len(pos) == 0:
-                continue
-            hit = np.flatnonzero(np.isin(idx[r], pos))
-            if len(hit):
-                first_rank[start + r] = hit[0] + 1  # the top-k order is exact, ties included
-            else:
-                beyond.append(r)
-        if beyond:
-            p_idx = np.empty(len(beyond), dtype=np.int64)
-            for j, r in enumerate(beyond):
-                pos = positives[start + r]
-                p_idx[j] = pos[int(np.argmax(sims[r, pos]))]  # first maximum = lowest index among tied positives
-            block = sims[beyond]
-            p_sim = block[np.arange(len(beyond)), p_idx][:, None]
-            # Everything ranked before the best positive: strictly more similar, or equally similar
-            # with a lower index (the stable tie-break).
-            before = np.count_nonzero(block > p_sim, axis=1)
-            before += np.count_nonzero((block == p_sim) & (np.arange(n_db)[None, :] < p_idx[:, None]), axis=1)
-            first_rank[start + np.asarray(beyond)] = before + 1
+    for start in range(0, len(beyond), step):
+        rows = np.asarray(beyond[start:start + step])
+        block = q[rows] @ db.T  # (b, N)
+        p_idx = np.empty(len(rows), dtype=np.int64)
+        for j, r in enumerate(rows):
+            pos = positives[r]
+            p_idx[j] = pos[int(np.argmax(block[j, pos]))]  # first maximum = lowest index among tied positives
+        p_sim = block[np.arange(len(rows)), p_idx][:, None]
+        before = np.count_nonzero(block > p_sim, axis=1)
+        before += np.count_nonzero((block == p_sim) & (np.arange(n_db)[None, :] < p_idx[:, None]), axis=1)
+        # The top k said the positive ranks below k; the recount agrees (k + 1 at least) whatever
+        # the BLAS does with a different block shape in the last bit.
+        first_rank[rows] = np.maximum(before + 1, k + 1)
     return Retrieval(top_indices=top_idx, top_similarities=top_sim, first_positive_rank=first_rank,
                      num_positives=num_pos)
+
+
+def top_k(
+    *,
+    queries: np.ndarray,
+    database: np.ndarray,
+    k: int,
+    threads: int | None = None,
+    query_block: int = QUERY_BLOCK,
+    db_tile: int = DB_TILE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The k most similar database items per query (dot product), best first, ties to the lower index.
+
+    Exact: the same result as a stable sort of each full row by (-similarity, index). The
+    (queries x database) matrix is never held: each block of `query_block` queries walks the
+    database in tiles of about `db_tile` items (a remainder joins the last tile), keeping a running
+    top k per query. Tiles arrive in increasing database index, so an item that only equals the
+    current k-th value can never enter (the k-th came earlier, with a lower index): only strictly
+    greater items are candidates, and rows whose tile maximum does not beat their k-th value are
+    skipped after one pass. Query blocks run on `threads` threads (default: the BLAS's thread
+    count) with a single-threaded BLAS each, so the bookkeeping runs beside the products.
+    """
+    q = np.ascontiguousarray(queries, dtype=np.float32)
+    db = np.ascontiguousarray(database, dtype=np.float32)
+    n_q, n_db = len(q), len(db)
+    if not (1 <= k <= n_db):
+        raise ValueError(f"k must be in [1, {n_db}], got {k=}")
+    tile = max(db_tile, k)
+    n_tiles = max(1, n_db // tile)
+    bounds = [(i * tile, (i + 1) * tile if i < n_tiles - 1 else n_db) for i in range(n_tiles)]
+    top_idx = np.zeros((n_q, k), dtype=np.int64)
+    top_sim = np.zeros((n_q, k), dtype=np.float32)
+
+    def run_block(start: int) -> None:
+        stop = min(n_q, start + query_block)
+        idx, val = _top_k_tiled(q[start:stop], db, k=k, bounds=bounds)
+        top_idx[start:stop], top_sim[start:stop] = idx, val
+
+    starts = range(0, n_q, query_block)
+    n_threads = min(threads or _blas_threads(), len(starts))
+    if n_threads <= 1:
+        for start in starts:
+            run_block(start)
+    else:
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(n_threads) as pool:
+            list(pool.map(run_block, starts))  # list(): re-raise a worker's exception here
+    return top_idx, top_sim
+
+
+def _blas_threads() -> int:
+    counts = [int(info.get("num_threads") or 1) for info in threadpool_info() if info.get("user_api") == "blas"]
+    return max(counts, default=1)
+
+
+def _top_k_tiled(q: np.ndarray, db: np.ndarray, *, k: int, bounds: Sequence[tuple[int, int]]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """`top_k` for one query block over the database tiles `bounds` (see there)."""
+    b = len(q)
+    lo, hi = bounds[0]
+    buf = np.empty((b, max(e - s for s, e in bounds)), dtype=np.float32)
+    sims = buf[:, :hi - lo]
+    np.matmul(q, db[lo:hi].T, out=sims)
+    idx, val = _top_k_stable(sims, k=k)  # the first tile seeds every row with k exact entries
+    for lo, hi in bounds[1:]:
+        sims = buf[:, :hi - lo]
+        np.matmul(q, db[lo:hi].T, out=sims)
+        row_max = sims.max(axis=1)
+        if np.isnan(row_max).any():  # max propagates NaN: one check per tile row
+            raise ValueError("similarities contain NaN (descriptors must be finite)")
+        rows = np.flatnonzero(row_max > val[:, -1])
+        if len(rows) == 0:
+            continue
+        sub = sims[rows]
+        while len(rows):
+            # Take each row's best remaining item (argmax: the lowest index among equals) while
+            # it beats the row's k-th value; insert it behind the equal values already kept.
+            col = sub.argmax(axis=1)
+            best = sub[np.arange(len(rows)), col]
+            better = best > val[rows, -1]
+            if not better.all():
+                rows, sub, col, best = rows[better], sub[better], col[better], best[better]
+                if len(rows) == 0:
+                    break
+            _insert(idx, val, rows=rows, index=col + lo, value=best)
+            sub[np.arange(len(rows)), col] = -np.inf
+    return idx, val
+
+
+def _insert(idx: np.ndarray, val: np.ndarray, *, rows: np.ndarray, index: np.ndarray, value: np.ndarray) -> None:
+    """Insert one (index, value) into each of `rows` of a sorted top k, dropping the k-th.
+
+    The new item has a higher index than every kept one, so it goes after the kept items that are
+    >= its value.
+    """
+    k = val.shape[1]
+    v, i = val[rows], idx[rows]
+    at = np.count_nonzero(v >= value[:, None], axis=1)[:, None]  # < k: the value beats the k-th
+    col = np.arange(k)[None, :]
+    shifted_v = np.concatenate([v[:, :1], v[:, :-1]], axis=1)
+    shifted_i = np.concatenate([i[:, :1], i[:, :-1]], axis=1)
+    val[rows] = np.where(col < at, v, np.where(col == at, value[:, None], shifted_v))
+    idx[rows] = np.where(col < at, i, np.where(col == at, index[:, None], shifted_i))
 
 
 # Columns per row sampled to bound the k-th largest similarity from below (see _top_k_stable).
@@ -210,13 +330,31 @@ def recall_at(
     return out
 
 
-def pr_curve(*, top1_similarity: np.ndarray, top1_is_positive: np.ndarray, has_positive: np.ndarray) -> PRCurve:
+def pr_curve(
+    *,
+    top1_similarity: np.ndarray,
+    top1_is_positive: np.ndarray,
+    has_positive: np.ndarray,
+    definition: F1Definition = "paper",
+) -> PRCurve:
     """Precision/recall of top-1 acceptance over thresholds = every distinct top-1 similarity.
 
-    Accept a query when its top-1 similarity >= threshold. TP: accepted and top-1 is a positive;
-    FP: accepted and it is not; FN: rejected and the query has a positive in the database; TN:
-    rejected and it has none. P = TP/(TP+FP), R = TP/(TP+FN).
+    "paper" (the default; DATA_AND_PROTOCOL.md section 3, after Hou et al.): accept a query when
+    its top-1 similarity is strictly greater than the threshold and judge only the top-1 candidate:
+    TP = accepted and the top-1 is a positive (within the radius), FP = accepted and it is not,
+    FN = rejected and the top-1 is a positive, TN = rejected and it is not. At the highest
+    threshold nothing is accepted (precision taken as 1, recall 0, F1 0), and "greater than" never
+    accepts the queries at the lowest similarity: when all top-1 similarities are equal, max F1 is 0.
+
+    "place_recognition" (this project's earlier default, scikit-learn's thresholding): accept when
+    the top-1 similarity >= the threshold; TP and FP as above, FN = rejected and the query has a
+    positive anywhere in the database, TN = rejected and it has none. It reads lower at the same
+    retrieval quality (a rejected query whose top-1 was wrong still counts as a miss).
+
+    P = TP/(TP+FP), R = TP/(TP+FN) (0 when TP+FN = 0), F1 = 2PR/(P+R) (0 when P+R = 0).
     """
+    if definition not in F1_DEFINITIONS:
+        raise ValueError(f"definition must be one of {', '.join(F1_DEFINITIONS)}, got {definition!r}")
     sim = np.asarray(top1_similarity, dtype=np.float64)
     correct = np.asarray(top1_is_positive, dtype=bool)
     has = np.asarray(has_positive, dtype=bool)
@@ -227,15 +365,21 @@ def pr_curve(*, top1_similarity: np.ndarray, top1_is_positive: np.ndarray, has_p
         return PRCurve(precision=np.ones(1), recall=np.zeros(1), thresholds=empty, f1=empty)
     order = np.argsort(-sim, kind="stable")
     s, c, h = sim[order], correct[order], has[order]
-    tp = np.cumsum(c)
-    fp = np.cumsum(~c)
-    # FN at threshold t: rejected queries (after position i) that have a positive.
-    fn = int(h.sum()) - np.cumsum(h)
-    # The last position of each run of equal similarities is where that threshold's counts are complete.
+    # The last position of each run of equal similarities: where a ">=" threshold's counts are complete.
     last = np.flatnonzero(np.r_[s[1:] != s[:-1], True])
-    tp, fp, fn = tp[last], fp[last], fn[last]
-    precision = tp / np.maximum(tp + fp, 1)
+    tp_upto = np.r_[0, np.cumsum(c)]  # tp_upto[m]: correct top-1 among the m most similar
+    if definition == "paper":
+        accepted = np.r_[0, last[:-1] + 1]  # "> threshold": every query before the threshold's run
+        tp = tp_upto[accepted]
+        fp = accepted - tp
+        fn = int(c.sum()) - tp
+    else:
+        accepted = last + 1
+        tp = tp_upto[accepted]
+        fp = accepted - tp
+        fn = int(h.sum()) - np.r_[0, np.cumsum(h)][accepted]
     with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
         recall = np.where(tp + fn > 0, tp / np.maximum(tp + fn, 1), 0.0)
         f1 = np.where(precision + recall > 0, 2 * precision * recall / (precision + recall), 0.0)
     return PRCurve(precision=np.r_[1.0, precision], recall=np.r_[0.0, recall], thresholds=s[last], f1=f1)
@@ -266,52 +410,123 @@ def evaluate_direction(
     radius: float = 20.0,
     recall_ns: Sequence[int] = (1, 5, 10, 15, 20),
     no_positive: NoPositivePolicy = "exclude",
+    f1: F1Definition = "paper",
     block_elements: int = DEFAULT_BLOCK_ELEMENTS,
     query_index: np.ndarray | None = None,
+    query_groups: np.ndarray | None = None,
+    database_groups: np.ndarray | None = None,
 ) -> DirectionResult:
     """The whole protocol for one direction: recall@N, max F1 (+ threshold), AP, per-query records.
 
-    Metric keys: "recall@N", "max_f1", "max_f1_threshold", "ap", "queries", "no_positive_queries".
+    With `query_groups` / `database_groups` (one label per item, e.g. the sequence), each query is
+    ranked only against the database items of its own group; records keep the original query
+    order and database indices. Metric keys: "recall@N", "max_f1", "max_f1_threshold", "ap",
+    "queries", "no_positive_queries".
     """
     if no_positive not in ("exclude", "fail"):
         raise ValueError(f"no_positive must be 'exclude' or 'fail', got {no_positive=}")
+    if f1 not in F1_DEFINITIONS:
+        raise ValueError(f"f1 must be one of {', '.join(F1_DEFINITIONS)}, got {f1!r}")
+    qd = np.asarray(query_descriptors)
+    dd = np.asarray(database_descriptors)
     qpos = np.asarray(query_positions, dtype=np.float64).reshape(-1, 2)
     dpos = np.asarray(database_positions, dtype=np.float64).reshape(-1, 2)
-    positives = positive_sets(query_positions=qpos, database_positions=dpos, radius=radius)
     k = max(recall_ns) if len(recall_ns) else 1
-    ret = retrieve(queries=query_descriptors, database=database_descriptors, positives=positives, k=k,
-                   block_elements=block_elements)
-    ranks = ret.first_positive_rank
+    n_q = len(qpos)
+    ranks = np.zeros(n_q, dtype=np.int64)
+    top1 = np.zeros(n_q, dtype=np.int64)
+    top1_sim = np.zeros(n_q, dtype=np.float32)
+    for q_rows, d_rows in _group_rows(n_q=n_q, n_db=len(dpos), query_groups=query_groups,
+                                      database_groups=database_groups):
+        positives = positive_sets(query_positions=qpos[q_rows], database_positions=dpos[d_rows], radius=radius)
+        ret = retrieve(queries=qd[q_rows], database=dd[d_rows], positives=positives, k=k,
+                       block_elements=block_elements)
+        ranks[q_rows] = ret.first_positive_rank
+        top1[q_rows] = d_rows[ret.top_indices[:, 0]]
+        top1_sim[q_rows] = ret.top_similarities[:, 0]
+    return _summarise(ranks=ranks, top1=top1, top1_sim=top1_sim, qpos=qpos, dpos=dpos, recall_ns=recall_ns,
+                      no_positive=no_positive, f1=f1, query_index=query_index)
+
+
+def _summarise(*, ranks: np.ndarray, top1: np.ndarray, top1_sim: np.ndarray, qpos: np.ndarray, dpos: np.ndarray,
+               recall_ns: Sequence[int], no_positive: NoPositivePolicy, f1: F1Definition,
+               query_index: np.ndarray | None) -> DirectionResult:
+    """Metrics, PR curve and records from the per-query retrieval results."""
+    n_q = len(ranks)
     has = ranks > 0
-    top1 = ret.top_indices[:, 0]
-    top1_sim = ret.top_similarities[:, 0]
-    top1_dist = np.hypot(*(dpos[top1] - qpos).T) if len(qpos) else np.zeros(0)
-    curve = pr_curve(top1_similarity=top1_sim, top1_is_positive=ranks == 1, has_positive=has)
-    f1, thr = max_f1(curve)
+    top1_dist = np.hypot(*(dpos[top1] - qpos).T) if n_q else np.zeros(0)
+    curve = pr_curve(top1_similarity=top1_sim, top1_is_positive=ranks == 1, has_positive=has, definition=f1)
+    best_f1, thr = max_f1(curve)
     metrics: dict[str, float] = {f"recall@{n}": v for n, v in
                                  recall_at(first_positive_rank=ranks, ns=recall_ns, no_positive=no_positive).items()}
-    metrics.update(max_f1=f1, max_f1_threshold=thr, ap=average_precision(curve), queries=float(len(ranks)),
+    metrics.update(max_f1=best_f1, max_f1_threshold=thr, ap=average_precision(curve), queries=float(n_q),
                    no_positive_queries=float(np.count_nonzero(~has)))
     records = QueryRecords(
-        query_index=np.arange(len(ranks)) if query_index is None else np.asarray(query_index, dtype=np.int64),
+        query_index=np.arange(n_q) if query_index is None else np.asarray(query_index, dtype=np.int64),
         first_positive_rank=ranks, top1_index=top1, top1_similarity=top1_sim, top1_distance=top1_dist,
         has_positive=has,
     )
     return DirectionResult(metrics=metrics, records=records, pr=curve)
 
 
+def _pooled(parts: Sequence[tuple[np.ndarray, np.ndarray, DirectionResult]], *, qpos: np.ndarray, dpos: np.ndarray,
+            recall_ns: Sequence[int], no_positive: NoPositivePolicy, f1: F1Definition) -> DirectionResult:
+    """One direction over the union of per-group results (query rows, database rows, result)."""
+    n_q = len(qpos)
+    ranks = np.zeros(n_q, dtype=np.int64)
+    top1 = np.zeros(n_q, dtype=np.int64)
+    top1_sim = np.zeros(n_q, dtype=np.float32)
+    for q_rows, d_rows, res in parts:
+        ranks[q_rows] = res.records.first_positive_rank
+        top1[q_rows] = d_rows[res.records.top1_index]
+        top1_sim[q_rows] = res.records.top1_similarity
+    return _summarise(ranks=ranks, top1=top1, top1_sim=top1_sim, qpos=qpos, dpos=dpos, recall_ns=recall_ns,
+                      no_positive=no_positive, f1=f1, query_index=None)
+
+
+def _group_rows(*, n_q: int, n_db: int, query_groups: np.ndarray | None, database_groups: np.ndarray | None
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(query rows, database rows) per group; one group of everything without labels."""
+    if (query_groups is None) != (database_groups is None):
+        raise ValueError("give both query_groups and database_groups, or neither")
+    if query_groups is None or database_groups is None:
+        return [(np.arange(n_q), np.arange(n_db))]
+    qg, dg = np.asarray(query_groups), np.asarray(database_groups)
+    if qg.shape != (n_q,) or dg.shape != (n_db,):
+        raise ValueError(f"need one group label per item, got {qg.shape=} for {n_q} queries, {dg.shape=} for {n_db}")
+    out = []
+    for g in dict.fromkeys(qg.tolist()):  # first-appearance order
+        d_rows = np.flatnonzero(dg == g)
+        if len(d_rows) == 0:
+            raise ValueError(f"group {g!r} has queries but no database item")
+        out.append((np.flatnonzero(qg == g), d_rows))
+    return out
+
+
 @dataclass(frozen=True)
 class EvalResult:
-    """Both directions of one split. `metrics` keys: 2D->3D unprefixed, 3D->2D under "3d2d/"."""
+    """Both directions of one split. `metrics` keys: 2D->3D unprefixed, 3D->2D under "3d2d/".
+
+    `per_group`: with two or more groups (sequences), each group evaluated on its own; their
+    metrics appear in `metrics` under "<group>/" (see `group_key`), e.g. "2013_05_28_drive_0000_sync/recall@1".
+    """
 
     image_to_points: DirectionResult
     points_to_image: DirectionResult
+    per_group: Mapping[str, EvalResult] = field(default_factory=dict)
 
     @property
     def metrics(self) -> dict[str, float]:
         out = dict(self.image_to_points.metrics)
         out.update({f"3d2d/{k}": v for k, v in self.points_to_image.metrics.items()})
+        for name, sub in self.per_group.items():
+            out.update({f"{group_key(name)}/{k}": v for k, v in sub.metrics.items()})
         return out
+
+
+def group_key(name: str) -> str:
+    """A group (sequence) name as a metric-name segment: characters outside [A-Za-z0-9_.-] become "_"."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", str(name)) or "_"
 
 
 def evaluate_split(
@@ -323,12 +538,39 @@ def evaluate_split(
     radius: float = 20.0,
     recall_ns: Sequence[int] = (1, 5, 10, 15, 20),
     no_positive: NoPositivePolicy = "exclude",
+    f1: F1Definition = "paper",
     block_elements: int = DEFAULT_BLOCK_ELEMENTS,
+    image_groups: np.ndarray | None = None,
+    point_groups: np.ndarray | None = None,
 ) -> EvalResult:
-    """2D->3D (image queries vs point-cloud database) and 3D->2D (the reverse) on one split."""
-    common = dict(radius=radius, recall_ns=recall_ns, no_positive=no_positive, block_elements=block_elements)
-    i2p = evaluate_direction(query_descriptors=image_descriptors, query_positions=image_positions,
-                             database_descriptors=point_descriptors, database_positions=point_positions, **common)
-    p2i = evaluate_direction(query_descriptors=point_descriptors, query_positions=point_positions,
-                             database_descriptors=image_descriptors, database_positions=image_positions, **common)
-    return EvalResult(image_to_points=i2p, points_to_image=p2i)
+    """2D->3D (image queries vs point-cloud database) and 3D->2D (the reverse) on one split.
+
+    With group labels (the sequence of each image / point cloud), every query is matched only
+    within its own group, and with two or more groups each group is also evaluated on its own
+    (`EvalResult.per_group`); the pooled numbers are over the union of the per-group rankings.
+    """
+    common = dict(radius=radius, recall_ns=recall_ns, no_positive=no_positive, f1=f1, block_elements=block_elements)
+    img_d, img_p = np.asarray(image_descriptors), np.asarray(image_positions, dtype=np.float64).reshape(-1, 2)
+    pc_d, pc_p = np.asarray(point_descriptors), np.asarray(point_positions, dtype=np.float64).reshape(-1, 2)
+    groups = _group_rows(n_q=len(img_p), n_db=len(pc_p), query_groups=image_groups,
+                                   database_groups=point_groups)
+    if len(groups) < 2:
+        i2p = evaluate_direction(query_descriptors=img_d, query_positions=img_p, database_descriptors=pc_d,
+                                 database_positions=pc_p, query_groups=image_groups, database_groups=point_groups,
+                                 **common)
+        p2i = evaluate_direction(query_descriptors=pc_d, query_positions=pc_p, database_descriptors=img_d,
+                                 database_positions=img_p, query_groups=point_groups, database_groups=image_groups,
+                                 **common)
+        return EvalResult(image_to_points=i2p, points_to_image=p2i)
+    names = list(dict.fromkeys(np.asarray(image_groups).tolist()))
+    if set(np.asarray(point_groups).tolist()) != set(names):
+        raise ValueError("image and point-cloud group labels differ (every group needs both modalities)")
+    per_group = {str(g): evaluate_split(image_descriptors=img_d[im], image_positions=img_p[im],
+                                        point_descriptors=pc_d[pc], point_positions=pc_p[pc], **common)
+                 for g, (im, pc) in zip(names, groups, strict=True)}
+    pool = dict(recall_ns=recall_ns, no_positive=no_positive, f1=f1)
+    i2p = _pooled([(im, pc, res.image_to_points) for (im, pc), res in zip(groups, per_group.values())],
+                  qpos=img_p, dpos=pc_p, **pool)
+    p2i = _pooled([(pc, im, res.points_to_image) for (im, pc), res in zip(groups, per_group.values())],
+                  qpos=pc_p, dpos=img_p, **pool)
+    return EvalResult(image_to_points=i2p, points_to_image=p2i, per_group=per_group)

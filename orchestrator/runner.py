@@ -85,13 +85,20 @@ def execute_run(
     run_dir = Path(run_dir)
     apply_threads(cfg.train.threads)  # before the provenance tags record them
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
-    tracker = _open_tracker(cfg, run_dir=run_dir, experiment=experiment, run_name=run_name, tags=tags,
-                            parent_run_id=parent_run_id, enabled=tracking_enabled, device=device)
+    tracker = _open_tracker(cfg, run_dir=run_dir, experiment=experiment, run_name=run_name,
+                            tags={**protocol_tags(cfg), **(tags or {})}, parent_run_id=parent_run_id,
+                            enabled=tracking_enabled, device=device)
     try:
         result = train(cfg, datasets=datasets, run_dir=run_dir, tracker=tracker, epoch_callback=epoch_callback,
                        quiet=quiet, device=device)
         final = evaluate_test_split(cfg, datasets=datasets, checkpoint=result.best_checkpoint,
                                     plots_dir=run_dir / "plots", device=device)
+        # Metric names (the report reads them): pooled "test/recall@{1,5,10,15,20}", "test/max_f1",
+        # "test/max_f1_threshold", "test/ap", "test/queries", "test/no_positive_queries" and the same
+        # under "test/3d2d/"; with two or more test sequences also each sequence alone,
+        # "test/<sequence>/recall@1", ..., "test/<sequence>/3d2d/recall@1", ... (<sequence> as
+        # evaluate.group_key writes it); "val/..." and "best/val/..." likewise. The max F1
+        # definition is the tag T.MAX_F1_DEFINITION (protocol_tags).
         metrics = {**{k: v for k, v in result.metrics.items() if k != "best_epoch"}, **final.metrics,
                    "best_epoch": result.metrics["best_epoch"]}
         # Per-epoch "val/..." stays the history; the selected checkpoint's values go under "best/", at the
@@ -149,6 +156,17 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
                             config_hash=config_hash(cfg), device=numerics[T.DEVICE])
     tracker.set_tags(numerics)  # threads, BLAS pools, device, precision: what the numbers depend on
     return tracker
+
+
+def protocol_tags(cfg: RunConfig) -> dict[str, str]:
+    """What a reader needs beside the metrics: which max F1 they are, and a paper-preset run
+    without pretrained weights (not comparable with the paper's values; warned about)."""
+    out = {T.MAX_F1_DEFINITION: cfg.eval.f1}
+    if cfg.preset == "paper" and cfg.model.pretrained is None:
+        log.warning("preset 'paper' without model.pretrained: the image tower starts from random weights "
+                    "(the paper fine-tunes ImageNet ViT-S/16 weights); the run is tagged %s=none", T.PRETRAINED)
+        out[T.PRETRAINED] = "none"
+    return out
 
 
 def log_dataset(tracker: tracking.RunTracker, cfg: RunConfig, *, context: str) -> None:
@@ -317,7 +335,7 @@ def evaluate_checkpoint(
     result = evaluate_encoded(enc=enc, cfg=cfg)
     metrics = {f"{split}/{k}": float(v) for k, v in result.metrics.items()}
     tags = {T.KIND: T.EVAL_KIND, T.CHECKPOINT: str(Path(checkpoint).resolve()), T.SPLIT: split,
-            T.CONFIG_HASH: config_hash(cfg), T.DATA: cfg.data.path}
+            T.CONFIG_HASH: config_hash(cfg), T.DATA: cfg.data.path, **protocol_tags(cfg)}
     if train_run_id:
         tags[EVALUATED_RUN_TAG] = train_run_id
     tracker = tracking.start_run(experiment=experiment, run_name=f"eval-{split}-{Path(checkpoint).stem}", tags=tags)

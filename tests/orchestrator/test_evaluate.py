@@ -31,9 +31,13 @@ def test_all_correct():
     res = ev.evaluate_direction(query_descriptors=d, query_positions=_line(6), database_descriptors=d,
                                 database_positions=_line(6), recall_ns=(1, 5))
     assert res.metrics["recall@1"] == 1.0 and res.metrics["recall@5"] == 1.0
-    assert res.metrics["max_f1"] == 1.0 and res.metrics["ap"] == pytest.approx(1.0)
     assert res.records.first_positive_rank.tolist() == [1] * 6
     assert np.allclose(res.records.top1_distance, 0.0)
+    # Every top-1 similarity is 1.0: one threshold, and the paper's "greater than" accepts nothing.
+    assert res.metrics["max_f1"] == 0.0 and res.metrics["max_f1_threshold"] == 1.0
+    pr = ev.evaluate_direction(query_descriptors=d, query_positions=_line(6), database_descriptors=d,
+                               database_positions=_line(6), recall_ns=(1, 5), f1="place_recognition")
+    assert pr.metrics["max_f1"] == 1.0 and pr.metrics["ap"] == pytest.approx(1.0)
 
 
 def test_all_wrong_gives_zero_recall_at_1_and_exact_ranks():
@@ -126,11 +130,11 @@ def test_queries_without_positive_excluded_or_counted_as_failures():
         ev.evaluate_direction(**common, no_positive="drop")  # type: ignore[arg-type]
 
 
-def test_max_f1_counts_tp_fp_fn_tn_as_the_protocol_says():
+def test_place_recognition_f1_counts_tp_fp_fn_tn_as_that_convention_says():
     # sims 0.9 correct, 0.8 wrong (has positive), 0.7 wrong (no positive), 0.6 correct
     curve = ev.pr_curve(top1_similarity=np.array([0.9, 0.8, 0.7, 0.6]),
                         top1_is_positive=np.array([True, False, False, True]),
-                        has_positive=np.array([True, True, False, True]))
+                        has_positive=np.array([True, True, False, True]), definition="place_recognition")
     assert curve.thresholds.tolist() == [0.9, 0.8, 0.7, 0.6]
     # t=0.9: TP1 FP0 FN2 -> P1 R1/3; t=0.8: TP1 FP1 FN1 -> P.5 R.5; t=0.7: TP1 FP2 FN1 -> P1/3 R.5;
     # t=0.6: TP2 FP2 FN0 -> P.5 R1
@@ -140,11 +144,53 @@ def test_max_f1_counts_tp_fp_fn_tn_as_the_protocol_says():
     assert f1 == pytest.approx(2 * 0.5 * 1 / 1.5) and thr == 0.6
 
 
+def test_paper_f1_accepts_above_the_threshold_and_judges_only_the_top1():
+    # The same four queries. Paper: accept when sim > threshold; FN = rejected with a correct top-1,
+    # TN = rejected with a wrong top-1 (whether or not the database holds a positive).
+    curve = ev.pr_curve(top1_similarity=np.array([0.9, 0.8, 0.7, 0.6]),
+                        top1_is_positive=np.array([True, False, False, True]),
+                        has_positive=np.array([True, True, False, True]))
+    assert curve.thresholds.tolist() == [0.9, 0.8, 0.7, 0.6]
+    # t=0.9: nothing accepted, TP0 FP0 FN2 -> P (taken as) 1, R0, F1 0;
+    # t=0.8: {0.9}: TP1 FP0 FN1 -> P1 R.5 F1 2/3; t=0.7: {0.9, 0.8}: TP1 FP1 FN1 -> P.5 R.5 F1 .5;
+    # t=0.6: {0.9, 0.8, 0.7}: TP1 FP2 FN1 -> P1/3 R.5 F1 .4 (the 0.6 query itself is never accepted)
+    assert np.allclose(curve.precision[1:], [1, 1, 0.5, 1 / 3])
+    assert np.allclose(curve.recall[1:], [0, 0.5, 0.5, 0.5])
+    assert np.allclose(curve.f1, [0, 2 / 3, 0.5, 0.4])
+    f1, thr = ev.max_f1(curve)
+    assert f1 == pytest.approx(2 / 3) and thr == 0.8
+    # has_positive plays no part in the paper's counts
+    same = ev.pr_curve(top1_similarity=np.array([0.9, 0.8, 0.7, 0.6]),
+                       top1_is_positive=np.array([True, False, False, True]), has_positive=np.ones(4, bool))
+    assert np.array_equal(same.f1, curve.f1)
+
+
+def test_paper_f1_reads_higher_than_place_recognition_when_wrong_top1s_are_rejected():
+    # 0.9 correct, 0.8 correct, 0.3 wrong top-1 but the query has a positive deeper down.
+    args = dict(top1_similarity=np.array([0.9, 0.8, 0.3]), top1_is_positive=np.array([True, True, False]),
+                has_positive=np.array([True, True, True]))
+    paper = ev.max_f1(ev.pr_curve(**args))
+    place = ev.max_f1(ev.pr_curve(**args, definition="place_recognition"))
+    # paper: t=0.3 accepts {0.9, 0.8}: TP2 FP0 FN0 -> F1 1. place recognition: best at t=0.8:
+    # TP2 FP0 FN1 (the rejected query has a positive) -> P1 R2/3 F1 0.8.
+    assert paper == (1.0, 0.3)
+    assert place[0] == pytest.approx(0.8) and place[1] == 0.8
+    with pytest.raises(ValueError, match="definition"):
+        ev.pr_curve(**args, definition="hou")  # type: ignore[arg-type]
+
+
 def test_equal_top1_similarities_form_one_threshold():
-    curve = ev.pr_curve(top1_similarity=np.array([0.5, 0.5, 0.2]), top1_is_positive=np.array([True, False, True]),
-                        has_positive=np.array([True, True, True]))
+    sims = np.array([0.5, 0.5, 0.2])
+    correct = np.array([True, False, True])
+    curve = ev.pr_curve(top1_similarity=sims, top1_is_positive=correct, has_positive=np.ones(3, bool),
+                        definition="place_recognition")
     assert curve.thresholds.tolist() == [0.5, 0.2]
     assert np.allclose(curve.precision[1:], [0.5, 2 / 3])
+    # Paper: at t=0.5 neither tied query is accepted (not greater); at t=0.2 both are: TP1 FP1 FN1.
+    paper = ev.pr_curve(top1_similarity=sims, top1_is_positive=correct, has_positive=np.ones(3, bool))
+    assert paper.thresholds.tolist() == [0.5, 0.2]
+    assert np.allclose(paper.precision[1:], [1, 0.5]) and np.allclose(paper.recall[1:], [0, 0.5])
+    assert ev.max_f1(paper) == (pytest.approx(0.5), 0.2)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -155,7 +201,8 @@ def test_pr_and_ap_match_scikit_learn_where_definitions_agree(seed):
     n = 60
     correct = rng.random(n) < 0.5
     sims = np.round(rng.uniform(size=n), 2)  # some ties
-    curve = ev.pr_curve(top1_similarity=sims, top1_is_positive=correct, has_positive=correct)
+    curve = ev.pr_curve(top1_similarity=sims, top1_is_positive=correct, has_positive=correct,
+                        definition="place_recognition")
     p, r, t = precision_recall_curve(correct, sims)
     # scikit-learn: ascending thresholds, last point (P=1, R=0); ours: descending, first point (P=1, R=0).
     assert np.allclose(curve.thresholds, t[::-1])
@@ -175,3 +222,115 @@ def test_both_directions_and_per_query_csv():
     assert {"recall@20", "max_f1", "max_f1_threshold", "ap", "3d2d/max_f1"} <= set(m)
     lines = res.image_to_points.records.to_csv().splitlines()
     assert lines[0].startswith("query,first_positive_rank") and len(lines) == 11
+
+
+def _f1_by_hand(sims, correct, has, definition):
+    """Both definitions spelled out query by query (DATA_AND_PROTOCOL.md section 3)."""
+    best = (0.0, float("nan"))
+    for t in sorted(set(sims.tolist()), reverse=True):
+        tp = fp = fn = 0
+        for s, c, h in zip(sims, correct, has, strict=True):
+            accepted = s > t if definition == "paper" else s >= t
+            if accepted:
+                tp, fp = tp + int(c), fp + int(not c)
+            elif (c if definition == "paper" else h):
+                fn += 1
+        p = tp / (tp + fp) if tp + fp else 1.0
+        r = tp / (tp + fn) if tp + fn else 0.0
+        f1 = 2 * p * r / (p + r) if p + r else 0.0
+        if f1 > best[0] + 1e-12:
+            best = (f1, t)
+    return best
+
+
+@pytest.mark.parametrize("definition", ["paper", "place_recognition"])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_max_f1_matches_a_query_by_query_count(definition, seed):
+    rng = np.random.default_rng(seed)
+    n = 40
+    has = rng.random(n) < 0.8
+    correct = has & (rng.random(n) < 0.6)
+    sims = np.round(rng.uniform(size=n), 1)  # many ties
+    f1, thr = ev.max_f1(ev.pr_curve(top1_similarity=sims, top1_is_positive=correct, has_positive=has,
+                                    definition=definition))
+    want_f1, want_thr = _f1_by_hand(sims, correct, has, definition)
+    assert f1 == pytest.approx(want_f1) and thr == want_thr
+
+
+def _reference_top_k(q: np.ndarray, db: np.ndarray, k: int) -> np.ndarray:
+    """Stable sort of each full row by (-similarity, index), in float64 (exact for the test data)."""
+    sims = q.astype(np.float64) @ db.T.astype(np.float64)
+    return np.lexsort((np.broadcast_to(np.arange(len(db)), sims.shape), -sims), axis=-1)[:, :k]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_tiled_top_k_equals_a_full_stable_sort_with_deliberate_ties(seed):
+    # Entries in quarters and few dimensions: every dot product is exact in float32 (any BLAS, any
+    # blocking) and ties are everywhere, also across tile edges; a third of the database copies
+    # item 0 and one query is all zeros (a row that is one big tie).
+    rng = np.random.default_rng(seed)
+    n, n_q, k = 3000 + 97 * seed, 150, [1, 5, 20, 37][seed]
+    db = (rng.integers(-3, 4, size=(n, 6)) / 4).astype(np.float32)
+    db[rng.integers(0, n, n // 3)] = db[0]
+    q = (rng.integers(-3, 4, size=(n_q, 6)) / 4).astype(np.float32)
+    q[7] = 0.0
+    want = _reference_top_k(q, db, k)
+    for threads, block, tile in [(1, 64, 256), (2, 32, 500), (2, 1024, 4096), (1, 7, 1)]:
+        idx, val = ev.top_k(queries=q, database=db, k=k, threads=threads, query_block=block, db_tile=tile)
+        assert np.array_equal(idx, want), (threads, block, tile)
+        assert np.array_equal(val, np.take_along_axis(q @ db.T, want, axis=1))
+    assert idx[7].tolist() == list(range(k))
+
+
+def test_retrieve_ranks_equal_a_full_sort_beyond_the_top_k():
+    rng = np.random.default_rng(5)
+    n, n_q, k = 5000, 80, 5
+    db = (rng.integers(-2, 3, size=(n, 5)) / 2).astype(np.float32)
+    q = (rng.integers(-2, 3, size=(n_q, 5)) / 2).astype(np.float32)
+    positives = [np.sort(rng.choice(n, size=int(rng.integers(0, 4)), replace=False)) for _ in range(n_q)]
+    ret = ev.retrieve(queries=q, database=db, positives=positives, k=k, block_elements=3 * n)
+    order = _reference_top_k(q, db, n)
+    assert np.array_equal(ret.top_indices, order[:, :k])
+    for i, pos in enumerate(positives):
+        want = 1 + int(np.flatnonzero(np.isin(order[i], pos))[0]) if len(pos) else 0
+        assert ret.first_positive_rank[i] == want
+    assert (ret.first_positive_rank > k).sum() > 20  # the recount path ran for many queries
+
+
+def test_non_finite_descriptors_are_an_error():
+    db = np.ones((9000, 4), np.float32)
+    db[8000, 2] = np.nan  # not in the first tile
+    with pytest.raises(ValueError, match="NaN"):
+        ev.top_k(queries=np.ones((3, 4), np.float32), database=db, k=2)
+
+
+def test_groups_match_each_query_only_within_its_sequence():
+    # Two sequences at the same coordinates: without groups, urban queries would retrieve the
+    # identical highway descriptors (and their positions would count as positives).
+    rng = np.random.default_rng(2)
+    base = _unit(rng.normal(size=(8, 16)))
+    img = np.concatenate([base, base])  # queries 0-7 urban, 8-15 highway
+    pc = np.concatenate([base[::-1], base])  # urban database reversed: urban top-1 goes wrong
+    pos = np.concatenate([_line(8), _line(8)])
+    groups = np.array(["urban"] * 8 + ["highway"] * 8)
+    res = ev.evaluate_split(image_descriptors=img, image_positions=pos, point_descriptors=pc, point_positions=pos,
+                            recall_ns=(1,), image_groups=groups, point_groups=groups)
+    assert set(res.per_group) == {"urban", "highway"}
+    m = res.metrics
+    assert m["highway/recall@1"] == 1.0
+    assert m["urban/recall@1"] == 0.0  # matched to the reversed urban database, never to highway's copy
+    assert m["recall@1"] == 0.5 and m["queries"] == 16 and m["urban/queries"] == 8
+    assert {"urban/3d2d/recall@1", "highway/max_f1"} <= set(m)
+    urban = res.image_to_points.records.top1_index[:8]
+    assert np.all(urban < 8) and np.all(res.image_to_points.records.top1_index[8:] >= 8)
+    # the pooled records are the union of the per-sequence ones (database indices mapped back)
+    alone = res.per_group["highway"].image_to_points.records
+    assert np.array_equal(res.image_to_points.records.top1_index[8:], alone.top1_index + 8)
+    with pytest.raises(ValueError, match="group"):
+        ev.evaluate_split(image_descriptors=img, image_positions=pos, point_descriptors=pc, point_positions=pos,
+                          image_groups=groups, point_groups=np.array(["urban"] * 16))
+
+
+def test_group_key_keeps_metric_names_valid():
+    assert ev.group_key("2013_05_28_drive_0000_sync") == "2013_05_28_drive_0000_sync"
+    assert ev.group_key("seq 1/a") == "seq_1_a"
