@@ -41,7 +41,7 @@ BLAS_THREADS = "i2ploc.blas_threads"  # threadpoolctl: "<api>:<library>=<threads
 THREAD_ENV = "i2ploc.thread_env"  # OMP/MKL/OPENBLAS_NUM_THREADS as the process saw them ("-" = unset)
 PRECISION = "i2ploc.precision"
 PRETRAINED = "i2ploc.pretrained"  # "none" when a preset that expects pretrained weights ran without
-MAX_F1_DEFINITION = "i2ploc.max_f1_definition"  # "paper" | "retrieval": which max F1 the run's numbers are
+MAX_F1_DEFINITION = "i2ploc.max_f1_definition"  # "paper" | "place_recognition" (evaluate.F1_DEFINITIONS)
 GIT_COMMIT = "git.commit"
 GIT_DIRTY = "git.dirty"
 VERSION_PREFIX = "version."  # version.<package>

@@ -25,19 +25,29 @@ class ReportFormat(StrEnum):  # orchestrator.report.FORMATS (a test keeps the tw
     csv = "csv"
 
 
+class ReportBy(StrEnum):
+    row = "row"  # one table over all test queries
+    sequence = "sequence"  # one table per test sequence (test/SEQ/... metrics)
+
+
 # The metric names a report column takes: recall@N (or MLflow's spelling recall_at_N), max_f1, ap,
-# optionally for the 3D->2D direction.
-_METRIC = re.compile(r"(3d2d/)?(recall(@|_at_)[1-9][0-9]*|max_f1|ap)")
+# optionally of one test sequence (SEQ/...) and for the 3D->2D direction. Whether the runs logged
+# it is checked by the report (orchestrator.report.metrics), with the known names.
+_METRIC = re.compile(r"([A-Za-z0-9_.-]+/)?(3d2d/)?(recall(@|_at_)[1-9][0-9]*|max_f1|ap)")
+_BASES = ("recall@1", "recall@5", "recall@10", "recall@20", "max_f1", "ap")
 
 
 def metric_column(metric: str) -> str:
     """`--metric` as the report names it ("val/recall_at_5" -> "val/recall@5"); UserError when unknown."""
-    split, sep, name = metric.partition("/")
+    from orchestrator.util import suggest
+
+    split, sep, name = metric.removeprefix("best/").partition("/")  # best/val/X: MLflow's name of val/X
     if not sep:
         split, name = "test", metric
     if split not in ("val", "test") or not _METRIC.fullmatch(name):
         raise UserError(f"--metric {metric!r}: expected SPLIT/NAME with SPLIT val or test and NAME recall@N, "
-                        "max_f1 or ap (3d2d/... for the reverse direction), e.g. test/recall@1")
+                        "max_f1 or ap (3d2d/... for the reverse direction), e.g. test/recall@1"
+                        + suggest(name.rpartition("/")[2].replace("_at_", "@"), _BASES))
     return f"{split}/{name.replace('_at_', '@')}"
 
 
@@ -49,13 +59,15 @@ def report(
     fmt: Annotated[ReportFormat, typer.Option("--format", "-f", help="Output format.")] = ReportFormat.rich,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Write to this file instead of the terminal.")] = None,
     quiet: QuietOpt = False,
+    by: Annotated[ReportBy, typer.Option("--by", help="row: one table; sequence: one table per test sequence "
+                                         "(urban and highway apart, as the paper's Tab. 2).")] = ReportBy.row,
 ) -> None:
     """The ablation table of a study: mean ± std over seeds, 95% intervals, Δ and paired tests vs the baseline."""
     from orchestrator import report as rp
-    from orchestrator.study import DEFAULT_METRICS, load_study
+    from orchestrator.study import load_study
 
     quiet_logging(quiet)
-    metrics = tuple(metric_column(m) for m in metric or ()) or DEFAULT_METRICS
+    metrics = tuple(metric_column(m) for m in metric or ()) or None  # None: the default columns
     if out is not None:
         if fmt is ReportFormat.rich:
             raise UserError("--out needs --format md, latex or csv (rich is for the terminal)")
@@ -63,8 +75,8 @@ def report(
 
         check_output_file(out, what="--out")
     study = load_study(name)
-    table = rp.build_report(study, metrics=metrics)
-    if not any(r.seeds for r in table.rows):
+    tables = rp.build_reports(study, metrics=metrics, by=by.value)
+    if not any(r.seeds for t in tables for r in t.rows):
         from orchestrator.launch import finished_hashes
 
         other = finished_hashes(study) - {r.config_hash for r in study.runs} - {""}
@@ -73,9 +85,9 @@ def report(
         raise UserError(f"study {study.name!r} has no finished runs for its current configs{hint} "
                         f"(run `i2ploc study run {name}`)")
     if fmt is ReportFormat.rich:
-        print_report(table)
+        print_report(*tables)
         return
-    text = rp.render(table, fmt=fmt.value)  # type: ignore[arg-type]
+    text = rp.render_many(tables, fmt=fmt.value)  # type: ignore[arg-type]
     if out is None:
         stdout_console.out(text, end="", highlight=False)
         return
@@ -93,9 +105,9 @@ def write_text(path: Path, text: str) -> None:
         raise UserError(f"--out {path}: cannot write ({err.strerror or type(err).__name__})") from None
 
 
-def print_report(table: rp.Report) -> None:
+def print_report(*tables: rp.Report) -> None:
     from orchestrator import report as rp
 
     # Piped or redirected (e.g. `make demo | tee`), rich would squeeze the table into 80 columns.
     console = stdout_console if stdout_console.is_terminal else Console(width=220)
-    console.print(rp.render(table, fmt="rich"))
+    console.print(rp.render_many(tables, fmt="rich"))

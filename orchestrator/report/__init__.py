@@ -3,8 +3,8 @@
 `build_report(study)` reads the study's FINISHED training runs from the tracking store (one per
 config hash) with their per-query test outcomes (`test_queries_2d3d.csv`, logged by the runner);
 `compute_report(...)` is the pure part (results in, table model out); `render(...)` turns the
-table into rich / Markdown / LaTeX / CSV. `build_sequence_reports` gives one table per test
-sequence. Modules: metrics (names), compute (table model), load (tracking store), render.
+table into rich / Markdown / LaTeX / CSV. `build_reports(by="sequence")` gives one table per
+test sequence. Modules: metrics (names), compute (table model), load (tracking store), render.
 """
 
 from orchestrator.report.compute import (
@@ -25,7 +25,7 @@ from orchestrator.report.compute import (
 from orchestrator.report.load import (
     QUERIES_ARTIFACT,
     build_report,
-    build_sequence_reports,
+    build_reports,
     load_results,
     outcomes_from_csv,
     row_parameters,
@@ -36,7 +36,7 @@ from orchestrator.report.render import FORMATS, Format, metric_name, render, ren
 
 __all__ = [
     "ALPHA", "F1_DEFINITIONS", "FORMATS", "MARKS", "MIN_SEEDS", "QUERIES_ARTIFACT", "Cell", "Format", "MetricName",
-    "QueryOutcomes", "Report", "RowReport", "RunResult", "aligned_samples", "build_report", "build_sequence_reports",
+    "QueryOutcomes", "Report", "RowReport", "RunResult", "aligned_samples", "build_report", "build_reports",
     "compute_report", "known_metrics", "load_results", "metric_name", "outcomes_from_csv", "parse_metric",
     "query_samples", "render", "render_many", "resolve_metrics", "row_parameters", "run_value", "sequence_reports",
     "sequences", "short", "study_plot_inputs",

@@ -22,6 +22,7 @@ from orchestrator.report.metrics import (
     BEST_EPOCH,
     F1_DEFINITION_PARAM,
     F1_DEFINITIONS,
+    LEGACY_F1_DEFINITION,
     MetricName,
     known_metrics,
     parse_metric,
@@ -48,7 +49,7 @@ MARKS = {
 }
 # What makes numbers of one config differ between machines (tags by the runner): seeds of one row
 # should agree on all of them.
-NUMERICS_TAGS = (tags.TORCH_THREADS, tags.DEVICE, tags.PRECISION)
+NUMERICS_TAGS = (tags.TORCH_THREADS, tags.BLAS_THREADS, tags.DEVICE, tags.PRECISION)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -86,6 +87,11 @@ class RunResult:
         """The max F1 definition the run used (tag, else its config); None for runs from before the setting."""
         value = self.tags.get(tags.MAX_F1_DEFINITION) or self.params.get(F1_DEFINITION_PARAM)
         return value or None
+
+    @property
+    def f1_computed_as(self) -> str:
+        """The definition its max F1 is recomputed with: its own, or for older runs the one they used then."""
+        return self.f1_definition or LEGACY_F1_DEFINITION
 
 
 # --------------------------------------------------------------------------- table model
@@ -158,25 +164,27 @@ def query_samples(r: RunResult, metric: MetricName) -> tuple[np.ndarray, np.ndar
     keep = _keep(q, scope=metric.scope)
     if keep is None:
         return None
-    if metric.base.startswith("recall@"):
+    if metric.base.startswith("recall@") and metric.base[len("recall@"):].isdigit():
         if r.no_positive == "exclude":
             keep = keep & (q.rank > 0)
         n = int(metric.base.split("@", 1)[1])
         return q.query[keep], ((q.rank > 0) & (q.rank <= n))[keep].astype(np.float64)
     if metric.base == "max_f1":
-        correct = (q.rank == 1).astype(np.float64)
-        # Columns: top-1 similarity, top-1 within the radius, and what counts as a miss when rejected:
-        # the paper's definition judges the top-1 only; the retrieval one asks if any positive exists.
-        counts = correct if r.f1_definition == "paper" else (q.rank > 0).astype(np.float64)
-        return q.query[keep], np.stack([q.top1_similarity, correct, counts], 1)[keep]
+        # columns: top-1 similarity, top-1 within the radius, the query has a positive
+        columns = [q.top1_similarity, (q.rank == 1).astype(np.float64), (q.rank > 0).astype(np.float64)]
+        return q.query[keep], np.stack(columns, 1)[keep]
     return None
 
 
-def _statistic(metric: MetricName) -> stats.Statistic | None:
-    """None = the per-query mean (closed form in stats); max F1 is a statistic of the whole sample."""
+def _statistic(metric: MetricName, runs: Sequence[RunResult]) -> stats.Statistic | None:
+    """None = the per-query mean (closed form in stats); max F1 is a statistic of the whole sample,
+    with the runs' definition (evaluate.pr_curve; a row whose seeds disagree is marked F)."""
     if metric.base == "max_f1":
+        definition = runs[0].f1_computed_as if runs else "paper"
+
         def f1(a: np.ndarray) -> float:
-            curve = pr_curve(top1_similarity=a[:, 0], top1_is_positive=a[:, 1] > 0.5, has_positive=a[:, 2] > 0.5)
+            curve = pr_curve(top1_similarity=a[:, 0], top1_is_positive=a[:, 1] > 0.5, has_positive=a[:, 2] > 0.5,
+                             definition=definition)  # type: ignore[arg-type]
             return float(max_f1(curve)[0])
         return f1
     return None
@@ -192,7 +200,7 @@ def run_value(r: RunResult, metric: str) -> float:
     m = parse_metric(metric)
     got = query_samples(r, m)
     if got is not None and len(got[0]):
-        return _value(got[1], _statistic(m))
+        return _value(got[1], _statistic(m, [r]))
     value = r.metrics.get(m.logged)
     return float(value) if value is not None else math.nan
 
@@ -281,12 +289,12 @@ def compute_report(
             run_ids=tuple(r.run_id for r in runs), run_seeds=tuple(r.seed for r in runs),
             epochs=tuple(r.selected_epoch for r in runs), marks=_marks(runs, compared_with_paper=bool(reference)),
         ))
-    definitions = {r.f1_definition for r in results}
+    definitions = {r.f1_computed_as for r in results}
     f1_definition = definitions.pop() if len(definitions) == 1 else ("mixed" if definitions else None)
     report = Report(study=study.name, description=study.spec.description, baseline=baseline, metrics=metrics,
                     rows=tuple(rows), reference_source=ref.source if ref else None, scope=scope,
                     f1_definition=f1_definition)
-    return replace(report, notes=tuple(_notes(report, compared=len(compared))))
+    return replace(report, notes=tuple(_notes(report, results=results, compared=len(compared))))
 
 
 def _cell(runs: Sequence[RunResult], metric: MetricName, *, n_boot: int, seed: int) -> Cell:
@@ -294,7 +302,8 @@ def _cell(runs: Sequence[RunResult], metric: MetricName, *, n_boot: int, seed: i
     samples = aligned_samples(runs, metric)
     ci = (math.nan, math.nan)
     if samples is not None:
-        iv = stats.seed_query_interval(samples=samples, statistic=_statistic(metric), n_boot=n_boot, seed=seed)
+        iv = stats.seed_query_interval(samples=samples, statistic=_statistic(metric, runs), n_boot=n_boot,
+                                       seed=seed)
         ci = (iv.low, iv.high)
     return Cell(n=summary.n, mean=summary.mean, std=summary.std, ci=ci, delta=None)
 
@@ -329,7 +338,8 @@ def _tests(row_runs: Mapping[str, list[RunResult]], *, baseline: str | None, met
         if samples is None:
             continue
         k = len(row_runs[baseline])
-        c = stats.paired_test(base=samples[:k], other=samples[k:], statistic=_statistic(m), n_boot=n_boot, seed=seed)
+        c = stats.paired_test(base=samples[:k], other=samples[k:], statistic=_statistic(m, row_runs[baseline]),
+                              n_boot=n_boot, seed=seed)
         out[row] = (c.p_value, c.test)
     return out
 
@@ -342,12 +352,12 @@ def _marks(runs: Sequence[RunResult], *, compared_with_paper: bool) -> tuple[str
         marks.append(MARK_NO_PRETRAINED)
     if any(len({r.tags.get(t) for r in runs if r.tags.get(t)}) > 1 for t in NUMERICS_TAGS):
         marks.append(MARK_MIXED_NUMERICS)
-    if len({r.f1_definition for r in runs}) > 1:
+    if len({r.f1_computed_as for r in runs}) > 1:
         marks.append(MARK_MIXED_F1)
     return tuple(marks)
 
 
-def _notes(report: Report, *, compared: int) -> list[str]:
+def _notes(report: Report, *, results: Sequence[RunResult], compared: int) -> list[str]:
     notes = []
     metric = report.compared_metric
     if compared and metric:
@@ -365,7 +375,7 @@ def _notes(report: Report, *, compared: int) -> list[str]:
     used = sorted({m for r in report.rows for m in r.marks})
     notes += [f"{m} = {MARKS[m]}" for m in used]
     if report.f1_definition is not None and any(parse_metric(m).base == "max_f1" for m in report.metrics):
-        notes.append(f"max F1: {F1_DEFINITIONS.get(report.f1_definition, report.f1_definition)}")
-    elif any(parse_metric(m).base == "max_f1" for m in report.metrics):
-        notes.append(f"max F1: {F1_DEFINITIONS['retrieval']} (runs from before the definition was logged)")
+        legacy = any(r.f1_definition is None for r in results)
+        notes.append(f"max F1: {F1_DEFINITIONS.get(report.f1_definition, report.f1_definition)}"
+                     + (" (some runs predate the logged definition: theirs is the one they used)" if legacy else ""))
     return notes

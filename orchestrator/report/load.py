@@ -92,6 +92,23 @@ def build_report(study: Study, *, metrics: Sequence[str] | None = None, n_boot: 
                           n_boot=n_boot)
 
 
+def build_reports(study: Study, *, metrics: Sequence[str] | None = None, by: str = "row",
+                  n_boot: int = 1000) -> list[Report]:
+    """`by="row"`: [the study's table]; `by="sequence"`: one table per test sequence (the store is read once).
+
+    A study without finished runs gives its (empty) pooled table either way, for the caller to say so.
+    """
+    if by not in ("row", "sequence"):
+        raise ValueError(f"by must be 'row' or 'sequence', got {by=}")
+    results = load_results(study)
+    params = row_parameters(study) if results else {}
+    table = compute_report(study, results=results, metrics=metrics, params=params, n_boot=n_boot)
+    if by == "row" or not any(r.seeds for r in table.rows):
+        return [table]
+    return sequence_reports(study, results=results, metrics=metrics or DEFAULT_METRICS, params=params,
+                            n_boot=n_boot)
+
+
 def sequence_reports(study: Study, *, results: Sequence[RunResult], metrics: Sequence[str] = DEFAULT_METRICS,
                      params: dict[str, int | None] | None = None, n_boot: int = 1000) -> list[Report]:
     """One table per test sequence (urban and highway apart, as the paper's Tab. 2), from `test/SEQ/...`.
@@ -116,9 +133,3 @@ def sequence_reports(study: Study, *, results: Sequence[RunResult], metrics: Seq
         out.append(compute_report(study, results=results, metrics=names, params=params, n_boot=n_boot,
                                   scope=f"test sequence {seq}"))
     return out
-
-
-def build_sequence_reports(study: Study, *, metrics: Sequence[str] = DEFAULT_METRICS,
-                           n_boot: int = 1000) -> list[Report]:
-    return sequence_reports(study, results=load_results(study), metrics=metrics, params=row_parameters(study),
-                            n_boot=n_boot)

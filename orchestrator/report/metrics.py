@@ -17,13 +17,16 @@ from orchestrator.tracking import metric_key
 BEST_EPOCH = "best_epoch"  # the runner's metric: epoch of the validation-selected checkpoint
 REVERSE = "3d2d"  # the point-cloud -> image direction's prefix
 SPLITS = ("test", "val")
-# The config key (flattened, as logged in the run's params) that names the max F1 definition.
-F1_DEFINITION_PARAM = "eval.max_f1"
+# The config key (flattened, as logged in the run's params) that names the max F1 definition;
+# the runner also tags it (tags.MAX_F1_DEFINITION). Names and meanings: evaluate.F1_DEFINITIONS.
+F1_DEFINITION_PARAM = "eval.f1"
+LEGACY_F1_DEFINITION = "place_recognition"  # what runs logged before the definition was a setting
 F1_DEFINITIONS = {
     "paper": "the paper's definition (only the top-1 is judged: rejected with the top-1 within 20 m is a false "
-             "negative, beyond it a true negative; DATA_AND_PROTOCOL.md section 3)",
-    "retrieval": "the place-recognition definition (rejected with any positive in the database is a false "
-                 "negative; reads 0.03-0.10 below the paper's)",
+             "negative, beyond it a true negative; accepted when similarity > threshold; DATA_AND_PROTOCOL.md "
+             "section 3)",
+    "place_recognition": "the place-recognition definition (rejected with any positive in the database is a "
+                         "false negative; reads 0.03-0.10 below the paper's)",
 }
 
 

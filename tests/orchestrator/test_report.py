@@ -146,15 +146,15 @@ def test_delta_and_p_are_on_the_first_metric(study: Study) -> None:
 
 
 def test_max_f1_per_run_follows_the_runs_definition(study: Study) -> None:
-    retrieval = next(x for x in _results(study) if x.row == "none" and x.seed == 0)
+    legacy = next(x for x in _results(study) if x.row == "none" and x.seed == 0)  # no tag: as runs were before
     paper = next(x for x in _results(study, run_tags={tags.MAX_F1_DEFINITION: "paper"}) if x.row == "none"
                  and x.seed == 0)
-    q = retrieval.queries
-    assert rp.run_value(retrieval, "test/max_f1") == pytest.approx(max_f1(pr_curve(
-        top1_similarity=q.top1_similarity, top1_is_positive=q.rank == 1, has_positive=q.rank > 0))[0])
-    assert rp.run_value(paper, "test/max_f1") == pytest.approx(max_f1(pr_curve(
-        top1_similarity=q.top1_similarity, top1_is_positive=q.rank == 1, has_positive=q.rank == 1))[0])
-    assert rp.run_value(paper, "test/max_f1") != pytest.approx(rp.run_value(retrieval, "test/max_f1"))
+    q = legacy.queries
+    common = dict(top1_similarity=q.top1_similarity, top1_is_positive=q.rank == 1, has_positive=q.rank > 0)
+    assert rp.run_value(legacy, "test/max_f1") == pytest.approx(
+        max_f1(pr_curve(**common, definition="place_recognition"))[0])
+    assert rp.run_value(paper, "test/max_f1") == pytest.approx(max_f1(pr_curve(**common, definition="paper"))[0])
+    assert rp.run_value(paper, "test/max_f1") != pytest.approx(rp.run_value(legacy, "test/max_f1"))
 
 
 def test_the_report_says_which_max_f1_definition(study: Study) -> None:

@@ -1,0 +1,127 @@
+"""Reports read from a real MLflow SQLite store (runs, tags, metrics and per-query CSV artifacts as the
+runner writes them), and `i2ploc report` through the installed entry point."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from orchestrator import report as rp
+from orchestrator import tags, tracking
+from orchestrator.study import load_study
+from tests.cli_helpers import assert_one_error_line, run_cli, run_i2ploc
+
+STUDY = {
+    "name": "store",
+    "base": {"preset": "tiny"},
+    "seeds": [0, 1],
+    "baseline": "none",
+    "rows": {"none": {"model.saliency": False}, "attn": {"model.saliency": True}},
+    "reference": {"source": "paper Tab. 4", "values": {"none": {"recall@1": 64.16}}},
+}
+P_HIT = {"none": 0.3, "attn": 0.7}
+QUERIES = 120
+SEQS = ("s_urban", "s_highway")
+
+
+def _write_run(run, *, index: int) -> str:
+    """One finished training run as the runner logs it: tags, best/val + test metrics, per-query CSV."""
+    rng = np.random.default_rng(index)
+    tracker = tracking.start_run(experiment="store", run_name=f"{run.row}-{run.seed}", tags={
+        tags.CONFIG_HASH: run.config_hash, tags.KIND: tags.TRAIN_KIND, tags.ROW: run.row, tags.SEED: str(run.seed),
+        tags.MAX_F1_DEFINITION: "paper", tags.PRETRAINED: "none",
+        # the attn row's second seed ran with 2 threads: the report marks the row
+        tags.TORCH_THREADS: "2" if (run.row, run.seed) == ("attn", 1) else "1"})
+    lines = ["query,first_positive_rank,top1_index,top1_similarity,top1_distance,has_positive,sequence"]
+    hits = {s: [] for s in SEQS}
+    for q in range(QUERIES):
+        rank = 1 if rng.random() < P_HIT[run.row] else int(rng.integers(2, 30))
+        seq = SEQS[q % 2]
+        hits[seq].append(rank == 1)
+        lines.append(f"{q},{rank},{q},{rng.random()!r},1.0,1,{seq}")
+    tracking.log_file_text(tracker, text="\n".join(lines) + "\n", name="test_queries_2d3d.csv")
+    epoch = 0 if run.row == "none" and run.seed == 1 else 3  # one untrained selection
+    metrics = {"test/recall@1": float(np.mean(hits[SEQS[0]] + hits[SEQS[1]])), "best/val/recall@1": 0.5,
+               "val/recall@1": 0.1, "best_epoch": float(epoch)}
+    metrics.update({f"test/{s}/recall@1": float(np.mean(h)) for s, h in hits.items()})
+    tracker.log_metrics(metrics, step=epoch)
+    tracker.terminate(status="FINISHED")
+    return tracker.run_id
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, dict[tuple[str, int], str]]]:
+    root = tmp_path_factory.mktemp("report-store")
+    (root / "studies").mkdir()
+    (root / "studies" / "store.yaml").write_text(yaml.safe_dump(STUDY))
+    old_cwd, old_uri = Path.cwd(), os.environ.get("MLFLOW_TRACKING_URI")
+    os.chdir(root)
+    os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{root / 'mlruns' / 'mlflow.db'}"
+    try:
+        study = load_study("store")
+        ids = {(run.row, run.seed): _write_run(run, index=i) for i, run in enumerate(study.runs)}
+        # an evaluation run of a checkpoint has the same config hash: it is not a table row
+        ev = tracking.start_run(experiment="store", run_name="eval", tags={
+            tags.CONFIG_HASH: study.runs[0].config_hash, tags.KIND: tags.EVAL_KIND})
+        ev.log_metrics({"test/recall@1": 0.99}, step=0)
+        ev.terminate(status="FINISHED")
+        yield root, ids
+    finally:
+        os.chdir(old_cwd)
+        if old_uri is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = old_uri
+
+
+def test_results_from_the_store_carry_ids_epochs_tags_and_sequences(ws) -> None:
+    _, ids = ws
+    results = rp.load_results(load_study("store"))
+    assert {(r.row, r.seed): r.run_id for r in results} == ids  # training runs only, not the eval run
+    none1 = next(r for r in results if (r.row, r.seed) == ("none", 1))
+    assert none1.selected_epoch == 0 and none1.f1_definition == "paper"
+    assert none1.queries is not None and set(none1.queries.sequence.tolist()) == set(SEQS)
+
+
+def test_report_from_the_store(ws) -> None:
+    _, ids = ws
+    study = load_study("store")
+    table = rp.compute_report(study, results=rp.load_results(study), metrics=("recall_at_1", "best/val/recall@1"),
+                              n_boot=100)
+    none, attn = (next(r for r in table.rows if r.name == n) for n in ("none", "attn"))
+    assert none.run_ids == (ids[("none", 0)], ids[("none", 1)]) and none.epochs == (3, 0)
+    assert "U" in none.marks and "P" in none.marks  # untrained selection; paper values without pretrained weights
+    assert "N" in attn.marks and "P" not in attn.marks  # mixed threads; no paper values for attn
+    assert none.cells["val/recall@1"].mean == pytest.approx(0.5)  # the selected checkpoint's, not the history's
+    assert attn.test == "seed-query-t" and attn.p_value < 0.05  # 2 seeds a row: df = 2, a 40-point gap gives ~0.04
+    assert table.f1_definition == "paper"
+
+
+def test_cli_unknown_metric_is_one_line_with_the_known_ones(ws) -> None:
+    root, _ = ws
+    res = run_i2ploc("report", "store", "-m", "test/s_urban/recal@1", cwd=root)
+    line = assert_one_error_line(res, code=2, needle="test/s_urban/recal@1")
+    assert "did you mean" in line
+
+
+def test_cli_report_by_sequence_and_run_ids_in_csv(ws, monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """The real entry point in-process (the error path above runs the installed program)."""
+    _, ids = ws
+    assert run_cli(monkeypatch, "report", "store", "--by", "sequence", "-f", "csv", "-m", "recall@1") == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert {r["scope"] for r in rows} == {f"test sequence {s}" for s in SEQS}
+    urban = next(r for r in rows if r["scope"] == "test sequence s_urban" and r["row"] == "attn")
+    assert urban["run_ids"].split() == [ids[("attn", 0)], ids[("attn", 1)]]
+    assert float(urban["recall@1_mean"]) > 0.5 and urban["p_holm"] != ""
+    assert run_cli(monkeypatch, "report", "store", "-f", "md") == 0
+    md = capsys.readouterr().out
+    assert f"- none: {ids[('none', 0)]} (seed 0, epoch 3), {ids[('none', 1)]} (seed 1, epoch 0)" in md
+    assert "max F1: the paper's definition" in md and "| epoch |" in md
