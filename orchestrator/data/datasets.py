@@ -58,6 +58,7 @@ from orchestrator.config import DataConfig
 from orchestrator.data.cache import GroupCache
 from orchestrator.data.format import SPLITS, FrameRecord, PreparedDataset, Split, open_dataset, read_submap
 from orchestrator.data.grouping import gather_groups, group_indices
+from orchestrator.data.resize import ResizeMode, aspect_differs, check_aspect, fit_image
 from orchestrator.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -112,10 +113,12 @@ def normalize_image(image: NDArray[np.float32]) -> NDArray[np.float32]:
 class _Images:
     """PNG -> RGB float32 (H, W, 3) in [0, 1] at the model's size (checks the stored size)."""
 
-    def __init__(self, *, root: Path, stored_size: tuple[int, int], size: tuple[int, int]) -> None:
+    def __init__(self, *, root: Path, stored_size: tuple[int, int], size: tuple[int, int],
+                 resize: ResizeMode = "error") -> None:
         self.root = root
         self.stored_size = stored_size
         self.size = size
+        self.resize = resize  # checked against the sizes by build_datasets (orchestrator/data/resize.py)
 
     def load(self, rel: str) -> NDArray[np.float32]:
         path = self.root / rel
@@ -127,10 +130,8 @@ class _Images:
                 f"{path}: image is {bgr.shape[0]}x{bgr.shape[1]}, dataset.yaml image_size says "
                 f"{self.stored_size[0]}x{self.stored_size[1]}"
             )
-        h, w = self.size
-        if (h, w) != bgr.shape[:2]:
-            shrink = h < bgr.shape[0] or w < bgr.shape[1]
-            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        # padding in the normalisation mean (BGR here), so that it reads 0 after normalising
+        bgr = fit_image(bgr, size=self.size, mode=self.resize, fill=[255.0 * m for m in IMAGE_MEAN[::-1]])
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
@@ -368,13 +369,24 @@ def build_datasets(*, data: DataConfig, model: ModelConfig, seed: int) -> Datase
             f"data.augment_yaw=true needs equirectangular panoramas (W = 2H); {dataset.root / 'dataset.yaml'} "
             f"has image_size {h}x{w}; pass --set data.augment_yaw=false for perspective images"
         )
-    images = _Images(root=dataset.root, stored_size=dataset.image_size, size=tuple(model.image_size))
+    check_aspect(stored=dataset.image_size, size=model.image_size, mode=data.resize,
+                 where=str(dataset.root / "dataset.yaml"))
+    if data.augment_yaw and data.resize in ("pad", "crop") and aspect_differs(dataset.image_size, model.image_size):
+        raise ConfigError(f"data.augment_yaw=true rolls a full panorama; data.resize={data.resize} cuts or pads it "
+                          f"({h}x{w} -> {model.image_size[0]}x{model.image_size[1]}): use stretch or no yaw augmentation")
+    images = _Images(root=dataset.root, stored_size=dataset.image_size, size=tuple(model.image_size),
+                     resize=data.resize)
     cache = GroupCache(directory=dataset.root / ".cache" / "groups") if data.cache else None
     submaps = _Submaps(root=dataset.root, num_points=data.num_points, num_groups=model.point_tokens,
                        group_size=model.group_size, cache=cache)
     _report_short_submaps(dataset=dataset, sequences=[n for names in splits.values() for n in names],
                           num_points=data.num_points)
-    train_records = [r for name in splits["train"] for r in dataset.sequences[name].frames]
+    # data.train_frames=queries: the 3 m query frames only (about 1/4 of the pairs; the paper's ablations)
+    train_records = [r for name in splits["train"] for r in dataset.sequences[name].frames
+                     if data.train_frames == "all" or r.role == "query"]
+    if not train_records:
+        raise DataError(f"{dataset.root / 'dataset.yaml'}: the train sequences ({', '.join(splits['train'])}) "
+                        f"have no query frame for data.train_frames=queries")
     train = TrainPairs(records=train_records, images=images, submaps=submaps, seed=seed,
                        color_jitter=data.color_jitter, augment_yaw=data.augment_yaw)
     evals = {
