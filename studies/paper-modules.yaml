@@ -1,10 +1,11 @@
 # The paper's module ablation (Li et al. 2025, Tab. 4): the SphereCNN tokenizer, saliency-guided
 # NetVLAD ("Attn"), and the Euclidean / hyperbolic relation-consistency losses, switched on one by one.
+# Trained as the paper's ablations were: on the query frames only (one every 3 m, ~1/4 of the pairs).
 name: paper-modules
 description: "Paper Tab. 4: SphereCNN tokenizer, saliency-guided NetVLAD (Attn), Euclidean and hyperbolic relation losses"
 base:
   preset: small
-  data: {path: data/synth}
+  data: {path: data/synth, train_frames: queries}
 seeds: [0, 1, 2]
 baseline: none
 switches:
@@ -22,7 +23,7 @@ rows:
   Attn+Hyp:     {model.saliency: true,  loss.euc_weight: 0, loss.hyp_weight: 2}
   Attn+Euc+Hyp: {model.saliency: true,  loss.euc_weight: 1, loss.hyp_weight: 2}
 reference:
-  source: "paper Tab. 4 (KITTI-360 urban, 1/4 of the training data, single runs; 332 queries: 1 query = 0.3 R@1 points)"
+  source: "paper Tab. 4 (KITTI-360 urban, 1/4 of the training data, single runs; 332 queries: 1 query = 0.3 R@1 points; max F1 as the paper defines it)"
   values:
     none:         {recall@1: 64.16, recall@5: 76.51, recall@20: 92.47, max_f1: 0.78}
     SphereCNN:    {recall@1: 60.84, recall@5: 78.31, recall@20: 92.77, max_f1: 0.75}
