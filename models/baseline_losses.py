@@ -70,6 +70,7 @@ class AETripletLoss(nn.Module):
     """`ae_triplet_loss` on flat (B * (2 + M), D) descriptors, tuples laid out one after another."""
 
     terms = ("total", "pair", "img_img", "img_pc", "pc_img", "pc_pc")
+    log_temperature = None  # no temperature: what the training loop asks every loss
 
     def __init__(self, *, negatives: int, margin: float = AE_MARGIN) -> None:
         super().__init__()
@@ -84,6 +85,7 @@ class AETripletLoss(nn.Module):
 
 class ClipSoftLoss(nn.Module):
     terms = ("total", "lidar", "image")
+    log_temperature = None  # T is fixed (1.0 as published), not learned
 
     def __init__(self, *, temperature: float = 1.0) -> None:
         super().__init__()

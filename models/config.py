@@ -58,9 +58,26 @@ class ModelConfig(Strict):
     clusters: int = Field(64, ge=1)  # K
     descriptor_dim: int = Field(256, ge=1)  # D_g, output descriptor size (L2-normalised)
 
+    # --- model family: the paper's baselines beside SaliencyI2PLoc (METHOD.md section 8) ---
+    # saliencyi2ploc reads the fields above. ae_spherical (AE-Spherical; SCNN-Contrast with
+    # loss.kind=infonce) reads image_size, clusters, descriptor_dim, pretrained (a torchvision
+    # ResNet-18), the ae_* widths, and takes the `point_tokens` FPS centres as its cloud (set
+    # group_size=1: the neighbourhoods are not read). lip_loc reads image_size, descriptor_dim,
+    # pretrained (a timm checkpoint, into both encoders), lip_encoder (its "vit" is patch_size,
+    # image_dim/depth/heads, mlp_ratio: ViT-S/16 at the paper preset) and the centres likewise.
+    family: Literal["saliencyi2ploc", "ae_spherical", "lip_loc"] = "saliencyi2ploc"
+    ae_image_widths: tuple[int, int, int, int] = (64, 128, 256, 512)  # SphereResNet-18 stage widths
+    ae_point_widths: tuple[int, int, int, int, int] = (64, 64, 64, 128, 1024)  # PointNetVLAD per-point convs
+    ae_stn_widths: tuple[int, int, int, int, int] = (64, 128, 1024, 512, 256)  # STN convs and hidden Linears
+    # resnet18 is not the paper's: a CPU-sized stand-in for the tiny / small presets (models/lip_loc.py).
+    lip_encoder: Literal["resnet50", "resnet18", "vit"] = "resnet50"
+
     @model_validator(mode="after")
     def _check(self) -> ModelConfig:
         h, w = self.image_size
+        if self.family == "ae_spherical" and (h % 32 or w % 32):
+            raise ValueError(f"ae_spherical's SphereResNet has output stride 32: image_size {self.image_size} "
+                             "must be a multiple of 32")
         if h % self.patch_size or w % self.patch_size:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size={self.patch_size}")
         if self.image_dim % self.image_heads:
@@ -95,6 +112,27 @@ class LossConfig(Strict):
     euc_relation: Literal["dot", "distance"] = "dot"  # [paper] dot product; [code] mean-normalised distance
     hyp_curvature: float = Field(0.1, gt=0)  # c of the Poincare ball
     relation_loss: Literal["mse", "smooth_l1"] = "mse"  # [paper] MSE; [code] smooth-L1
+    # infonce: InfoNCE + the relation terms above (SaliencyI2PLoc, SCNN-Contrast); triplet: AE-Spherical's
+    # 4 triplet terms + pair distance on (query, positive, negatives) tuples; clip_soft: LIP-Loc's
+    # soft-target CLIP loss at `temperature` (1.0 as published). The triplet_* fields are read by
+    # triplet only (the radii by the tuple sampler too).
+    kind: Literal["infonce", "triplet", "clip_soft"] = "infonce"
+    triplet_margin: float = Field(0.31622776601683794, gt=0)  # sqrt(0.1)
+    triplet_negatives: int = Field(5, ge=1)
+    triplet_positive_radius: float = Field(20.0, gt=0)  # metres: one positive within
+    triplet_negative_radius: float = Field(40.0, gt=0)  # metres: the negatives beyond
+
+    @model_validator(mode="after")
+    def _check(self) -> LossConfig:
+        if self.triplet_positive_radius > self.triplet_negative_radius:
+            raise ValueError(f"triplet_positive_radius={self.triplet_positive_radius} exceeds "
+                             f"triplet_negative_radius={self.triplet_negative_radius}")
+        return self
+
+
+# LossConfig fields that only the loss switch and the baselines' losses read (I2PLoss takes the others).
+BASELINE_LOSS_FIELDS = ("kind", "triplet_margin", "triplet_negatives", "triplet_positive_radius",
+                        "triplet_negative_radius")
 
 
 # Model sizes per preset; training / data defaults per preset live in orchestrator.config.
@@ -117,6 +155,10 @@ MODEL_PRESETS: dict[str, dict] = {
         "point_heads": 3,
         "clusters": 16,
         "descriptor_dim": 128,
+        "ae_image_widths": (32, 64, 128, 256),
+        "ae_point_widths": (32, 32, 32, 64, 512),
+        "ae_stn_widths": (32, 64, 512, 256, 128),
+        "lip_encoder": "resnet18",
     },
     # Seconds per epoch on 2 CPU cores: tests and the demo.
     "tiny": {
@@ -134,6 +176,10 @@ MODEL_PRESETS: dict[str, dict] = {
         "point_heads": 2,
         "clusters": 8,
         "descriptor_dim": 64,
+        "ae_image_widths": (8, 16, 32, 64),
+        "ae_point_widths": (16, 16, 16, 32, 128),
+        "ae_stn_widths": (16, 32, 128, 64, 32),
+        "lip_encoder": "resnet18",
     },
 }
 

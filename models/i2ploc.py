@@ -83,6 +83,8 @@ def build_model(cfg: ModelConfig) -> SaliencyI2PLoc:
     """The model of `cfg`; loads `cfg.pretrained` into the image tower if set (strict, names dropped keys)."""
     # Read the file first: a wrong path fails before the (large) model is built.
     state = read_checkpoint(cfg.pretrained) if cfg.pretrained else None
+    if cfg.family != "saliencyi2ploc":
+        return _build_baseline(cfg, state)
     scores = score_mode(cfg)
     head = dict(score_heads=cfg.saliency_heads, score_weighting=cfg.saliency_weighting,
                 aggregate_cls=cfg.aggregate_cls, clusters=cfg.clusters, out_dim=cfg.descriptor_dim,
@@ -101,6 +103,30 @@ def build_model(cfg: ModelConfig) -> SaliencyI2PLoc:
                            group_size=cfg.group_size)
     if state is not None:
         model.image_tower.load_timm_state_dict(state, source=cfg.pretrained)
+    return model
+
+
+def _build_baseline(cfg: ModelConfig, state: dict[str, Any] | None) -> SaliencyI2PLoc:
+    """AE-Spherical / LIP-Loc towers (METHOD.md section 8) in the same container and interface."""
+    if cfg.family == "ae_spherical":
+        from models.ae_spherical import ae_spherical_towers
+
+        image_tower, point_tower = ae_spherical_towers(
+            image_size=cfg.image_size, image_widths=cfg.ae_image_widths, point_widths=cfg.ae_point_widths,
+            stn_widths=cfg.ae_stn_widths, clusters=cfg.clusters, out_dim=cfg.descriptor_dim)
+        loaded = (image_tower,)  # a torchvision ResNet-18 into the SphereResNet
+    else:
+        from models.lip_loc import lip_loc_towers
+
+        image_tower, point_tower = lip_loc_towers(
+            encoder=cfg.lip_encoder, image_size=cfg.image_size, patch_size=cfg.patch_size, dim=cfg.image_dim,
+            depth=cfg.image_depth, heads=cfg.image_heads, mlp_ratio=cfg.mlp_ratio, out_dim=cfg.descriptor_dim)
+        loaded = (image_tower, point_tower)  # LIP-Loc starts both encoders from the same weights
+    model = SaliencyI2PLoc(image_tower=image_tower, point_tower=point_tower, point_tokens=cfg.point_tokens,
+                           group_size=cfg.group_size)
+    if state is not None:
+        for tower in loaded:
+            tower.load_pretrained(state, source=cfg.pretrained)
     return model
 
 
@@ -136,5 +162,6 @@ def model_summary(model: SaliencyI2PLoc) -> dict[str, Any]:
         },
         "image_grid": list(grid),
         "group_size": model.group_size,
-        "descriptor_dim": model.image_tower.head.netvlad.out_dim,
+        # LIP-Loc's projection head has no NetVLAD: it carries its own out_dim.
+        "descriptor_dim": getattr(model.image_tower.head, "out_dim", None) or model.image_tower.head.netvlad.out_dim,
     }

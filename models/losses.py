@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models import hyperbolic
-from models.config import LossConfig
+from models.config import BASELINE_LOSS_FIELDS, LossConfig
 
 # A learnable temperature is clamped from below, as CLIP clamps its logit scale at 100:
 # an unbounded 1/tau lets the logits blow up and training diverge.
@@ -191,6 +191,14 @@ class I2PLoss(nn.Module):
         return out
 
 
-def build_loss(cfg: LossConfig) -> I2PLoss:
-    """The loss of `cfg` (the one place a LossConfig becomes arguments)."""
-    return I2PLoss(**cfg.model_dump())
+def build_loss(cfg: LossConfig) -> nn.Module:
+    """The loss of `cfg` (the one place a LossConfig becomes arguments), switched by `cfg.kind`."""
+    if cfg.kind == "triplet":
+        from models.baseline_losses import AETripletLoss
+
+        return AETripletLoss(negatives=cfg.triplet_negatives, margin=cfg.triplet_margin)
+    if cfg.kind == "clip_soft":
+        from models.baseline_losses import ClipSoftLoss
+
+        return ClipSoftLoss(temperature=cfg.temperature)
+    return I2PLoss(**cfg.model_dump(exclude=set(BASELINE_LOSS_FIELDS)))

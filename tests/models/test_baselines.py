@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import timm
 import torch
@@ -11,12 +12,15 @@ import torchvision
 
 from models.ae_spherical import SEAttention, SphereResNet, ae_spherical_towers
 from models.baseline_losses import AETripletLoss, ClipSoftLoss, ae_triplet_loss, clip_soft_loss, triplet_term
-from models.i2ploc import SaliencyI2PLoc
+from models.config import MODEL_PRESETS, LossConfig, ModelConfig
+from models.i2ploc import SaliencyI2PLoc, build_model, model_summary
 from models.image_tower import CheckpointError
 from models.lip_loc import lip_loc_towers
-from models.losses import infonce
+from models.losses import I2PLoss, build_loss, infonce
 from models.pointnetvlad import STN, PointNetFeatures
+from orchestrator.config import resolve_config
 from orchestrator.data.range_image import lidar_input
+from orchestrator.train.loop import train_items
 
 TINY_AE = dict(image_size=(64, 128), image_widths=(8, 16, 32, 64), point_widths=(16, 16, 16, 32, 128),
                stn_widths=(16, 32, 128, 64, 32), clusters=8, out_dim=32)
@@ -289,3 +293,82 @@ def test_lip_loc_trains_with_the_soft_clip_loss() -> None:
     image = lidar_input(points, size=(16, 16)) + 0.1 * torch.randn(4, 3, 16, 16, generator=torch.Generator().manual_seed(0))
     losses = _fit(model, ClipSoftLoss(temperature=1.0), image, points, steps=5)
     assert losses[-1] < 0.7 * losses[0]
+
+
+# ----------------------------------------------------------------------------- the config switches
+
+
+def test_family_switch_builds_each_family_at_every_preset_with_its_interface() -> None:
+    for preset in ("tiny", "small"):
+        for family, extra in (("ae_spherical", {}), ("lip_loc", {"image_size": (64, 64)})):
+            cfg = ModelConfig(**{**MODEL_PRESETS[preset], "family": family, "group_size": 1, **extra})
+            torch.manual_seed(0)
+            model = build_model(cfg).eval()
+            summary = model_summary(model)
+            assert summary["descriptor_dim"] == cfg.descriptor_dim
+            assert set(model.parameter_groups()) == {"image", "point", "aggregator"}
+            pts = _clouds(2, cfg.point_tokens)
+            with torch.no_grad():
+                img, pc = model(torch.randn(2, 3, *cfg.image_size), torch.zeros(2, cfg.point_tokens, 1, 3), pts)
+            assert img.descriptor.shape == pc.descriptor.shape == (2, cfg.descriptor_dim), (preset, family)
+
+
+def test_paper_preset_parameter_counts_through_the_config() -> None:
+    model = build_model(ModelConfig(**{**MODEL_PRESETS["paper"], "family": "ae_spherical"}))
+    towers = model_summary(model)["towers"]
+    assert towers["image"]["trainable"] == 19_696_512  # 0.34 % below the published 19.763 M
+    assert towers["point"]["trainable"] == 20_041_289  # the published 20.041 M
+
+
+def test_ae_spherical_config_rejects_an_image_size_off_its_output_stride() -> None:
+    with pytest.raises(ValueError, match="multiple of 32"):
+        ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "ae_spherical", "image_size": (48, 96)})
+
+
+def test_pretrained_goes_to_the_family_encoders(tmp_path) -> None:
+    path = tmp_path / "r18.pt"
+    torch.save(timm.create_model("resnet18", pretrained=False).state_dict(), path)
+    cfg = ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "lip_loc", "image_size": (32, 32),
+                         "pretrained": str(path)})
+    model = build_model(cfg)
+    ref = torch.load(path, weights_only=True)["conv1.weight"]
+    for tower in (model.image_tower, model.point_tower):
+        torch.testing.assert_close(tower.backbone.conv1.weight, ref)
+    # a ResNet-18 is not a SphereResNet of the tiny widths: strict loading names the problem
+    with pytest.raises(CheckpointError, match="wrong shapes"):
+        build_model(ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "ae_spherical", "pretrained": str(path)}))
+
+
+def test_loss_kind_and_triplet_fields_switch_the_loss() -> None:
+    g = torch.Generator().manual_seed(0)
+    img, pc = torch.randn(14, 8, generator=g), torch.randn(14, 8, generator=g)
+    assert isinstance(build_loss(LossConfig()), I2PLoss)
+    assert isinstance(build_loss(LossConfig(kind="clip_soft")), ClipSoftLoss)
+    a = build_loss(LossConfig(kind="triplet"))
+    assert isinstance(a, AETripletLoss) and a.tuple_size == 7 and a.margin == pytest.approx(math.sqrt(0.1))
+    assert build_loss(LossConfig(kind="triplet", triplet_negatives=1)).tuple_size == 3
+    assert (a(img, pc)["total"] - build_loss(LossConfig(kind="triplet", triplet_margin=2.0))(img, pc)["total"]).abs() > 1e-3
+    t1 = build_loss(LossConfig(kind="clip_soft", temperature=1.0))(img[:4], pc[:4])["total"]
+    t2 = build_loss(LossConfig(kind="clip_soft", temperature=0.5))(img[:4], pc[:4])["total"]
+    assert abs(t1.item() - t2.item()) > 1e-3
+    with pytest.raises(ValueError, match="exceeds"):
+        LossConfig(triplet_positive_radius=50.0)
+
+
+def test_train_items_serves_tuples_only_for_the_triplet_loss() -> None:
+    class Pairs(torch.utils.data.Dataset):
+        positions = np.stack([np.arange(40) * 3.0, np.zeros(40)], axis=1)
+
+        def __len__(self) -> int:
+            return 40
+
+    pairs = Pairs()
+    assert train_items(pairs, cfg=resolve_config(preset="tiny")) is pairs  # the pair path is untouched
+    cfg = resolve_config(preset="tiny", overrides={"loss.kind": "triplet", "loss.triplet_negatives": 3,
+                                                   "loss.triplet_positive_radius": 6.0,
+                                                   "loss.triplet_negative_radius": 30.0})
+    tuples = train_items(pairs, cfg=cfg)
+    t = tuples.triplets
+    assert tuples.tuple_size == 5 and t.negatives.shape[1] == 3
+    assert (np.abs(t.queries - t.positives) * 3.0 <= 6.0).all()
+    assert (np.abs(t.queries[:, None] - t.negatives) * 3.0 > 30.0).all()

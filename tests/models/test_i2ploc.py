@@ -190,6 +190,12 @@ SWITCHES: dict[str, tuple[dict[str, Any], Any]] = {
     "aggregator": ({}, "netvlad"),
     "clusters": ({}, 4),
     "descriptor_dim": ({}, 32),
+    # the baselines' families (models/ae_spherical.py, models/lip_loc.py; tests/models/test_baselines.py)
+    "family": ({}, "ae_spherical"),
+    "ae_image_widths": ({"family": "ae_spherical"}, (8, 16, 32, 32)),
+    "ae_point_widths": ({"family": "ae_spherical"}, (16, 16, 16, 32, 64)),
+    "ae_stn_widths": ({"family": "ae_spherical"}, (16, 32, 64, 64, 32)),
+    "lip_encoder": ({"family": "lip_loc", "image_size": (32, 32)}, "vit"),
 }
 
 

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from models import losses as L
-from models.config import LossConfig
+from models.config import BASELINE_LOSS_FIELDS, LossConfig
 
 ATOL = 1e-4  # parity tolerance of shared/data/parity/README.md
 
@@ -178,6 +178,8 @@ def test_every_loss_config_key_is_covered() -> None:
     # Guard against a key added to LossConfig without a switch test here.
     covered = {"infonce", "temperature", "learnable_temperature", "euc_weight", "hyp_weight",
                "angle_weight", "euc_relation", "hyp_curvature", "relation_loss"}
+    # The loss switch and the baselines' fields: tests/models/test_baselines.py.
+    covered |= set(BASELINE_LOSS_FIELDS)
     assert set(LossConfig.model_fields) == covered
 
 
