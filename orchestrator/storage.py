@@ -1,7 +1,9 @@
 """Resolve a `--storage URL` to an Optuna storage for the work queue (and tuning).
 
-- none: a journal file under the tracking folder, `<mlruns>/queue/<study>.journal`: safe for
-  several processes on one machine, needs no server, has no heartbeat (the queue adds a lease).
+- none: a journal file under the tracking folder, `<mlruns>/queue/<study>.journal` for the work
+  queue and `<mlruns>/queue/<study>.tune.journal` for tuning (so that optuna-dashboard, opened on
+  the tuning file, shows tuning studies only, never the queue's bookkeeping): safe for several
+  processes on one machine, needs no server, has no heartbeat (the queue adds a lease).
 - `postgresql://...`: RDBStorage with a heartbeat, so a dead worker's trial goes stale and is
   handed to another worker; the way to spread one study over machines.
 - `sqlite://...`: refused for parallel workers (SQLite locks the whole file: "database is locked").
@@ -43,8 +45,13 @@ class QueueStorage:
     grace_s: int
 
 
-def default_journal_path(study: str, *, root: Path | None = None) -> Path:
-    return (root or DEFAULT_QUEUE_DIR) / f"{study}.journal"
+TUNE_JOURNAL_SUFFIX = ".tune.journal"
+Purpose = Literal["queue", "tune"]
+
+
+def default_journal_path(study: str, *, root: Path | None = None, purpose: Purpose = "queue") -> Path:
+    """The default journal of a study's work queue, or of its tuning (a file of its own)."""
+    return (root or DEFAULT_QUEUE_DIR) / (f"{study}{TUNE_JOURNAL_SUFFIX}" if purpose == "tune" else f"{study}.journal")
 
 
 def open_storage(
@@ -55,10 +62,11 @@ def open_storage(
     queue_dir: Path | None = None,
     heartbeat_s: int = HEARTBEAT_S,
     grace_s: int = GRACE_S,
+    purpose: Purpose = "queue",
 ) -> QueueStorage:
-    """The storage a study's queue lives in; one-line StorageError for a bad or unreachable URL."""
+    """The storage a study's queue (or tuning) lives in; one-line StorageError for a bad or unreachable URL."""
     if url is None or not url.strip():
-        return _journal(default_journal_path(study, root=queue_dir), grace_s=grace_s)
+        return _journal(default_journal_path(study, root=queue_dir, purpose=purpose), grace_s=grace_s)
     url = url.strip()
     parts = urlsplit(url)
     scheme = parts.scheme.lower()

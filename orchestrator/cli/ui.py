@@ -1,9 +1,9 @@
 """`i2ploc ui [--port P] [--storage URL] [--study NAME]`: MLflow and optuna-dashboard, on 127.0.0.1.
 
 The MLflow server reads the project's tracking store (MLFLOW_TRACKING_URI or the default SQLite
-file); optuna-dashboard reads the Optuna storage of the studies' queues and tuning (the given
---storage, the journal file of --study, else the most recently written journal under
-mlruns/queue). Both are child processes in their own process groups, stopped on Ctrl-C, SIGTERM
+file); optuna-dashboard reads the tuning storage (the given --storage, the tuning journal of
+--study, else the most recently written tuning journal `mlruns/queue/*.tune.journal`), never a
+work queue's journal: the queue's trials are bookkeeping, not a search. Both are child processes in their own process groups, stopped on Ctrl-C, SIGTERM
 or SIGHUP alike. The ports are checked before anything starts: a taken port is a one-line error
 at once, not a server that dies after its start-up.
 """
@@ -47,16 +47,21 @@ class Servers:
 
 def dashboard_storage(*, storage: str | None, study: str | None, queue_dir: Path | None = None) -> str | None:
     """What optuna-dashboard should open (a journal path or an RDB URL); None when nothing exists yet."""
-    from orchestrator.storage import DEFAULT_QUEUE_DIR, default_journal_path, open_storage
+    from orchestrator.storage import (
+        DEFAULT_QUEUE_DIR,
+        TUNE_JOURNAL_SUFFIX,
+        default_journal_path,
+        open_storage,
+    )
 
     if storage:
         return open_storage(storage, study=study or "ui", parallel=False).url  # validates the URL
     if study:
-        path = default_journal_path(study, root=queue_dir)
+        path = default_journal_path(study, root=queue_dir, purpose="tune")
         if not path.is_file():
-            raise UserError(f"--study {study!r}: no journal {path} yet (run `i2ploc study run` or `i2ploc tune` first)")
+            raise UserError(f"--study {study!r}: no tuning journal {path} yet (run `i2ploc tune run {study}` first)")
         return str(path)
-    journals = sorted((queue_dir or DEFAULT_QUEUE_DIR).glob("*.journal"), key=lambda p: p.stat().st_mtime)
+    journals = sorted((queue_dir or DEFAULT_QUEUE_DIR).glob(f"*{TUNE_JOURNAL_SUFFIX}"), key=lambda p: p.stat().st_mtime)
     return str(journals[-1]) if journals else None
 
 
@@ -187,8 +192,8 @@ def ui(
             if s.dashboard_url:
                 stdout_console.print(f"optuna-dashboard: {s.dashboard_url}   (storage {s.storage})", highlight=False)
             else:
-                log.warning("optuna-dashboard not started: no Optuna storage yet under %s (run `i2ploc tune run "
-                            "NAME` or `i2ploc study run NAME`, or pass --storage)", DEFAULT_QUEUE_DIR)
+                log.warning("optuna-dashboard not started: no tuning storage yet under %s (run `i2ploc tune run "
+                            "NAME`, or pass --storage)", DEFAULT_QUEUE_DIR)
             stdout_console.print("Ctrl-C stops both.", highlight=False)
             while all(p.poll() is None for p in s.processes):
                 time.sleep(0.5)

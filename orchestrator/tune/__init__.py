@@ -1,10 +1,13 @@
 """Hyperparameter search over a study's `tune` block: Optuna, pruned, resumable, spread over workers.
 
-One Optuna study per tuned row (`tune:<study>:<row>`), in the same storage as the study's work
-queue (orchestrator.storage: a journal file under mlruns/ by default, PostgreSQL across machines).
+One Optuna study per tuned row (`tune:<study>:<row>`, its objectives named), in a journal file of
+its own by default (`mlruns/queue/<study>.tune.journal`, beside the work queue's, so that
+optuna-dashboard shows tuning only), or the --storage URL (PostgreSQL across machines).
 Every trial is a training run (`execute_run`) of the row's config with the trial's parameters and
 a tuning seed (never a reporting seed); its validation metric is reported after every epoch as an
-intermediate value, and the pruner may stop it (StopRun -> MLflow status KILLED, trial PRUNED).
+intermediate value, and the pruner may stop it (StopRun -> MLflow status KILLED, trial PRUNED) -
+not before epoch 2, not before a few trials completed, never on a gap below the noise floor
+(space.make_pruner). The parent run gets Optuna's history and importance plots (tune.plots).
 
 MLflow: experiment = study; one parent run per tuned row (kept across sessions: its id is a user
 attr of the Optuna study, a resumed session reopens it); a child run per trial and tuning seed,

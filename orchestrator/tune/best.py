@@ -33,11 +33,11 @@ def best_params(study: Study, *, row: str | None = None, storage: str | None = N
                 queue_dir: Path | None = None) -> list[Best]:
     """The best COMPLETE trial of every tuned row (rows never tuned are reported as errors)."""
     out = []
-    if storage is None and not default_journal_path(study.name, root=queue_dir).exists():
+    journal = default_journal_path(study.name, root=queue_dir, purpose="tune")
+    if storage is None and not journal.exists():
         # reading must not create the journal file
-        raise UserError(f"no tuning storage {default_journal_path(study.name, root=queue_dir)}: "
-                        f"run `i2ploc tune {study.name}` first (or pass --storage)")
-    qs = open_storage(storage, study=study.name, queue_dir=queue_dir)
+        raise UserError(f"no tuning storage {journal}: run `i2ploc tune {study.name}` first (or pass --storage)")
+    qs = open_storage(storage, study=study.name, queue_dir=queue_dir, purpose="tune")
     for target in targets(study, row=row):
         try:
             ostudy = optuna.load_study(study_name=target.name, storage=qs.storage)

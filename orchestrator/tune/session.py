@@ -203,7 +203,7 @@ def run_tune(
         raise UserError("give --n-trials or --timeout (the study's tune block sets neither)")
     slots = w.parse_devices(devices, workers=workers)
     kwargs: dict[str, Any] = {} if grace_s is None else {"grace_s": grace_s}
-    qs = open_storage(storage, study=study.name, queue_dir=queue_dir, **kwargs)
+    qs = open_storage(storage, study=study.name, queue_dir=queue_dir, purpose="tune", **kwargs)
     if spec.second_objective is not None and spec.pruner != "none":
         log.warning("pruning is off: Optuna cannot prune a two-objective search (%s, %s)",
                     spec.objective, spec.second_objective)
@@ -249,6 +249,12 @@ def _tune_one(target: Target, *, qs: QueueStorage, storage: str | None, queue_di
         result = summarize(study, target=target, parent_run_id=parent, wall_s=time.time() - t0)
         with contextlib.suppress(Exception):
             _tag_best(result, target=target, study=study)
+        try:  # Optuna's history and importance plots on the parent run; never the session's failure
+            from orchestrator.tune.plots import log_search_plots  # pyplot: only where a session ends
+
+            log_search_plots(study, objective=target.spec.objective, parent_run_id=parent)
+        except Exception as err:
+            log.warning("tune plots of %s not logged: %s", target.name, err)
         tracking.Tracker(run_id=parent).terminate(status=status, error="interrupted" if status == "KILLED" else None)
     return result
 

@@ -4,7 +4,10 @@ pruner, a trial's config, and the rows to tune (Targets)."""
 from __future__ import annotations
 
 import hashlib
+import math
 import re
+import statistics
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -72,17 +75,75 @@ def make_sampler(spec: TuneSpec, *, seed: int, n_trials: int | None) -> optuna.s
     return optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup)
 
 
+# Pruning defaults (README "Tuning"). A trial is never cut:
+# - before PRUNE_MIN_EPOCH: epoch 1 mostly measures the warm-up, and the untrained epoch 0 is not
+#   reported at all;
+# - before a few trials have completed: a quarter of the budget, at least PRUNE_STARTUP_MIN and at
+#   most PRUNE_STARTUP_MAX (so a 4-trial budget prunes at most its last trial);
+# - on a gap below the noise floor: the trial's best value so far must lie below the median of
+#   the other trials at the same step by more than one validation query AND one binomial standard
+#   error at that median (sqrt(m (1 - m) / queries)); NoiseFloorPruner checks it after the pruner.
+PRUNE_MIN_EPOCH = 2
+PRUNE_STARTUP_MIN, PRUNE_STARTUP_MAX = 3, 5
+VAL_QUERIES_ATTR = "val_queries"  # trial user attr: queries of the validation split (the floor's unit)
+
+
+def pruner_startup(n_trials: int | None) -> int:
+    """Completed trials before the first pruning decision."""
+    if n_trials is None:
+        return PRUNE_STARTUP_MAX
+    return min(PRUNE_STARTUP_MAX, max(PRUNE_STARTUP_MIN, n_trials // 4))
+
+
+def noise_floor(*, reference: float, queries: int) -> float:
+    """The smallest gap (objective units) that may prune: one query, and one standard error at `reference`."""
+    m = min(1.0, max(0.0, reference))
+    return max(1.0 / queries, math.sqrt(m * (1.0 - m) / queries))
+
+
+class NoiseFloorPruner(optuna.pruners.BasePruner):
+    """Prunes only what the wrapped pruner prunes AND what trails its peers by more than the noise floor."""
+
+    def __init__(self, inner: optuna.pruners.BasePruner) -> None:
+        self.inner = inner
+
+    def prune(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> bool:
+        if not self.inner.prune(study, trial):
+            return False
+        step = trial.last_step
+        queries = trial.user_attrs.get(VAL_QUERIES_ATTR)
+        if step is None or not queries:
+            return False  # without the validation size there is no floor to judge the gap by
+        peers = [t.intermediate_values[step] for t in study.get_trials(deepcopy=False)
+                 if t.number != trial.number and step in t.intermediate_values]
+        if not peers:
+            return False
+        reference = statistics.median(peers)
+        values = [v for s, v in trial.intermediate_values.items() if s <= step and math.isfinite(v)]
+        if not values:
+            return True  # nothing finite to compare: the wrapped pruner's call stands
+        if study.direction == optuna.study.StudyDirection.MAXIMIZE:
+            gap = reference - max(values)
+        else:
+            gap = min(values) - reference
+        return gap > noise_floor(reference=reference, queries=int(queries))
+
+
 def make_pruner(spec: TuneSpec, *, steps: int, n_trials: int | None) -> optuna.pruners.BasePruner:
     """`steps` = training epochs x tuning seeds (the intermediate values of one full trial)."""
     if spec.second_objective is not None or spec.pruner == "none":
         return optuna.pruners.NopPruner()  # Optuna cannot prune multi-objective trials
+    startup = pruner_startup(n_trials)
+    inner: optuna.pruners.BasePruner
     if spec.pruner == "median":
-        # Compare once a few trials have finished: a quarter of the budget, between 1 and 5.
-        startup = 5 if n_trials is None else max(1, min(5, n_trials // 4))
-        return optuna.pruners.MedianPruner(n_startup_trials=startup, n_warmup_steps=1)
-    if spec.pruner == "successive_halving":
-        return optuna.pruners.SuccessiveHalvingPruner(min_resource=1, reduction_factor=3)
-    return optuna.pruners.HyperbandPruner(min_resource=1, max_resource=max(1, steps), reduction_factor=3)
+        inner = optuna.pruners.MedianPruner(n_startup_trials=startup, n_warmup_steps=PRUNE_MIN_EPOCH)
+    elif spec.pruner == "successive_halving":
+        inner = optuna.pruners.SuccessiveHalvingPruner(min_resource=PRUNE_MIN_EPOCH, reduction_factor=3,
+                                                       bootstrap_count=startup)
+    else:
+        inner = optuna.pruners.HyperbandPruner(min_resource=PRUNE_MIN_EPOCH, max_resource=max(PRUNE_MIN_EPOCH, steps),
+                                               reduction_factor=3, bootstrap_count=startup)
+    return NoiseFloorPruner(inner)
 
 
 def worker_seed(*, sampler_seed: int, worker: str, existing: int) -> int:
@@ -125,6 +186,11 @@ class Target:
         d = [self.spec.direction]
         return d + [self.spec.second_direction] if self.spec.second_objective else d
 
+    @property
+    def metric_names(self) -> list[str]:
+        """The objectives' names as Optuna records them (`val/recall@1`, ...)."""
+        return [self.spec.objective] + ([self.spec.second_objective] if self.spec.second_objective else [])
+
 
 def targets(study: Study, *, row: str | None = None) -> list[Target]:
     """The rows to tune (the block's `rows`, else every row), checked up front."""
@@ -152,10 +218,15 @@ def targets(study: Study, *, row: str | None = None) -> list[Target]:
 def open_study(target: Target, qs: QueueStorage, *, sampler: optuna.samplers.BaseSampler | None = None,
                n_trials: int | None = None) -> optuna.Study:
     try:
-        return optuna.create_study(
+        study = optuna.create_study(
             study_name=target.name, storage=qs.storage, load_if_exists=True, directions=target.directions,
             sampler=sampler, pruner=make_pruner(target.spec, steps=target.steps, n_trials=n_trials),
         )
+        if study.metric_names != target.metric_names:  # optuna-dashboard's axis names ("Objective 0" without)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)  # stable since 3.2, still tagged
+                study.set_metric_names(target.metric_names)
+        return study
     except ValueError as err:  # e.g. the directions changed since the study was created
         raise UserError(f"Optuna study {target.name!r} in {qs.url}: {err}") from None
     except Exception as err:  # an unreachable server surfaces here on first use

@@ -26,6 +26,7 @@ from orchestrator import workers as w
 from orchestrator.errors import ConfigError, StopRun
 from orchestrator.storage import QueueStorage, open_storage
 from orchestrator.tune.space import (
+    VAL_QUERIES_ATTR,
     Target,
     distributions,
     make_sampler,
@@ -132,7 +133,7 @@ def _open(spec: TuneWorkerSpec) -> tuple[Target, QueueStorage]:
 
     study = load_study(spec.study_path)
     target = targets(study, row=spec.row)[0]
-    return target, open_storage(spec.storage_url, study=study.name, **spec.storage_kwargs())
+    return target, open_storage(spec.storage_url, study=study.name, purpose="tune", **spec.storage_kwargs())
 
 
 def worker_main(spec: TuneWorkerSpec) -> int:
@@ -248,6 +249,9 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
                     reported.add(step)
                 with contextlib.suppress(Exception):
                     study._storage.set_trial_user_attr(trial._trial_id, A_EPOCH, step)
+                    if metrics.get("val/queries"):  # the unit of the pruner's noise floor (through the
+                        # trial, so that the trial should_prune reads carries it)
+                        trial.set_user_attr(VAL_QUERIES_ATTR, int(metrics["val/queries"]))
                 if pruning and trial.should_prune():
                     pruned["flag"] = True
                     raise StopRun(status="KILLED", reason=f"pruned by {tune.pruner} at epoch {epoch}")
