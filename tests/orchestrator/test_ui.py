@@ -34,15 +34,18 @@ def _get(url: str) -> tuple[int, str]:
 def project(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    qs = open_storage(None, study="uistudy")  # mlruns/queue/uistudy.journal, as `tune` makes it
+    qs = open_storage(None, study="uistudy", purpose="tune")  # mlruns/queue/uistudy.tune.journal, as `tune` makes it
     optuna.create_study(study_name="tune:uistudy:row", storage=qs.storage, direction="maximize")
     return tmp_path
 
 
 def test_dashboard_storage_choice(project: Path) -> None:
-    assert ui_cli.dashboard_storage(storage=None, study=None) == str(Path("mlruns/queue/uistudy.journal"))
-    assert ui_cli.dashboard_storage(storage=None, study="uistudy").endswith("uistudy.journal")
-    with pytest.raises(UserError, match="no journal"):
+    assert ui_cli.dashboard_storage(storage=None, study=None) == str(Path("mlruns/queue/uistudy.tune.journal"))
+    assert ui_cli.dashboard_storage(storage=None, study="uistudy").endswith("uistudy.tune.journal")
+    # a newer work-queue journal is never what the dashboard opens
+    open_storage(None, study="later")
+    assert ui_cli.dashboard_storage(storage=None, study=None) == str(Path("mlruns/queue/uistudy.tune.journal"))
+    with pytest.raises(UserError, match="no tuning journal"):
         ui_cli.dashboard_storage(storage=None, study="nope")
     with pytest.raises(UserError, match="unsupported scheme"):
         ui_cli.dashboard_storage(storage="mysql://x/y", study=None)
