@@ -1,0 +1,53 @@
+# The paper's Tab. 2 at a CPU scale: SaliencyI2PLoc (all pairs and 1/4 of them) against the baselines it
+# compares with (METHOD.md section 8), each trained with its own loss on the synthetic world:
+#   AE-Spherical   SphereResNet-18 + SE + NetVLAD | PointNetVLAD, triplet loss (5 negatives > 40 m,
+#                  1 positive <= 20 m, drawn afresh every epoch)
+#   SCNN-Contrast  the same encoders with InfoNCE (the paper's test that the contrastive loss helps)
+#   LIP-Loc        two CNN encoders (camera image | LiDAR range image), soft-target CLIP loss, T = 1
+# CPU scale: tiny preset widths; every row gets the same wall-clock budget (train.max_minutes), since the
+# triplet row sees 7 frames per query and LIP-Loc's two CNNs cost more per frame than the tiny ViTs. The
+# baselines read the FPS centres as their cloud (group_size 1; PointNetVLAD as published takes 4096
+# points, here all 2048 sampled). LIP-Loc's encoder is the CPU-sized ResNet-18 of the tiny preset (the
+# paper's: ResNet-50 or ViT-S/16, `model.lip_encoder`), and it sees the panorama: the synthetic world has
+# no perspective camera, while the paper compares LIP-Loc on the perspective camera (image_00).
+#
+# The families' published recipes, as overrides (not used at this scale; the tiny preset's AdamW
+# schedule trains every row here):
+#   AE-Spherical / SCNN-Contrast [paper]: train: {optimizer: sgd, lr_image: 0.005, momentum: 0.999,
+#     lr_point: 1.0e-4, weight_decay: 1.0e-3, warmup_epochs: 0, batch_size: 2, grad_accum: 64, epochs: 80},
+#     preset paper, model.point_tokens 4096. Not expressible here: the point tower's own Adam optimiser,
+#     SGD dampening 0.8 and the StepLR schedules (5 / 0.5 image, 2 / 0.8 point); the loop has one
+#     optimiser and a cosine schedule.
+#   LIP-Loc: loss {kind: clip_soft, temperature: 1.0}, model {lip_encoder: resnet50, image_size: [224, 224]}.
+name: paper-baselines
+description: "Paper Tab. 2: SaliencyI2PLoc (full, 1/4) vs AE-Spherical, SCNN-Contrast and LIP-Loc, each with its own loss (tiny preset, synthetic world)"
+base:
+  preset: tiny
+  data: {path: data/synth}
+  train: {epochs: 10, max_minutes: 4}
+seeds: [0, 1]
+baseline: SaliencyI2PLoc
+rows:
+  AE-Spherical:
+    model: {family: ae_spherical, group_size: 1, point_tokens: 2048}
+    loss: {kind: triplet}
+    train: {batch_size: 4}  # tuples of 7 frames: 28 frames per step
+  SCNN-Contrast:
+    model: {family: ae_spherical, group_size: 1, point_tokens: 2048}
+  LIP-Loc:
+    model: {family: lip_loc, group_size: 1, point_tokens: 2048}
+    loss: {kind: clip_soft, temperature: 1.0}
+  SaliencyI2PLoc-quarter: {data.train_frames: queries}
+  SaliencyI2PLoc: {}
+reference:
+  source: >-
+    paper Tab. 2 (KITTI-360 evaluation sets, 2D->3D, urban; single runs; recall@N in percent). Highway, the
+    same order R@1 / R@5 / R@20 / maxF1: AE-Spherical 10.64 / 22.28 / 45.30 / 0.31, SCNN-Contrast 22.77 /
+    37.13 / 60.40 / 0.37, LIP-Loc 37.87 / 58.42 / 79.46 / 0.55 (perspective camera), SaliencyI2PLoc-1/4
+    26.73 / 42.82 / 65.10 / 0.43, SaliencyI2PLoc 30.94 / 49.26 / 75.99 / 0.47
+  values:
+    AE-Spherical:           {recall@1: 41.57, recall@5: 60.54, recall@20: 79.52, max_f1: 0.59}
+    SCNN-Contrast:          {recall@1: 60.24, recall@5: 69.58, recall@20: 85.84, max_f1: 0.75}
+    LIP-Loc:                {recall@1: 64.46, recall@5: 79.52, recall@20: 91.27, max_f1: 0.79}
+    SaliencyI2PLoc-quarter: {recall@1: 69.28, recall@5: 81.63, recall@20: 93.98, max_f1: 0.82}
+    SaliencyI2PLoc:         {recall@1: 78.92, recall@5: 86.75, recall@20: 97.59, max_f1: 0.88}
