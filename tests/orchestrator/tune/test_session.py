@@ -1,8 +1,7 @@
-"""Tuning on real storages (journal file; PostgreSQL on loopback) and a real MLflow SQLite store.
-
-Trials run `tune_runfns.quick_run` (real MLflow runs, real epoch callbacks, fake training) so that
-the orchestration can be tested in seconds; test_tune_demo_real (slow) runs the real tiny model.
-"""
+"""orchestrator.tune.session and .trial: tuning on real storages (journal file; PostgreSQL on loopback)
+and a real MLflow SQLite store; trials run `tune_runfns.quick_run` (real MLflow runs, real epoch
+callbacks, fake training) so that the orchestration is tested in seconds; test_tune_real_tiny_runs
+(slow) runs the real tiny model."""
 
 from __future__ import annotations
 
@@ -17,135 +16,14 @@ from pathlib import Path
 import optuna
 import pytest
 import tune_runfns
-import yaml
 from optuna.trial import TrialState
-from typer.testing import CliRunner
+from tune_cases import RUN_FN, assert_states_match, child_runs, optuna_trials, write_study
 
 from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator import tune as tn
-from orchestrator.errors import ConfigError
 from orchestrator.storage import open_storage
-from orchestrator.study import load_study, parse_study
-
-HERE = Path(__file__).resolve().parent
-REPO = HERE.parents[1]
-RUN_FN = "tune_runfns:quick_run"
-STATUS = {"COMPLETE": "FINISHED", "PRUNED": "KILLED", "FAIL": "FAILED"}
-
-STUDY = """\
-# a study file with comments that --write-row must keep
-name: {name}
-description: tuning test
-base:
-  preset: tiny
-  train: {{epochs: {epochs}}}
-seeds: [0, 1]
-baseline: none
-rows:
-  none: {{loss.euc_weight: 0, loss.hyp_weight: 0}}   # the baseline
-  full: {{loss.euc_weight: 1, loss.hyp_weight: 2}}
-# the search
-tune:
-  objective: val/recall@1
-  n_trials: {n_trials}
-  pruner: {pruner}
-  rows: [full]
-  seeds: [1000]
-  space:
-    loss.euc_weight: {{low: 0.05, high: 20, log: true}}
-    loss.hyp_weight: {{low: 0.05, high: 20, log: true}}
-    loss.temperature: {{low: 0.01, high: 0.5, log: true}}
-    loss.hyp_curvature: {{low: 0.01, high: 0.5}}
-"""
-
-
-def write_study(tmp_path: Path, *, name: str = "tt", epochs: int = 6, n_trials: int = 10,
-                pruner: str = "median") -> Path:
-    path = tmp_path / f"{name}.yaml"
-    path.write_text(STUDY.format(name=name, epochs=epochs, n_trials=n_trials, pruner=pruner))
-    return path
-
-
-@pytest.fixture
-def env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """cwd = tmp_path (mlruns/ and its journal land there), MLflow on a SQLite file in tmp_path."""
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    monkeypatch.setenv("I2PLOC_TEST_LOG", str(tmp_path / "epochs.log"))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(HERE), str(REPO), os.environ.get("PYTHONPATH", "")]))
-    if str(HERE) not in sys.path:
-        monkeypatch.syspath_prepend(str(HERE))
-    return tmp_path
-
-
-def optuna_trials(study_name: str, *, row: str = "full", storage: str | None = None) -> list[optuna.trial.FrozenTrial]:
-    qs = open_storage(storage, study=study_name)
-    return optuna.load_study(study_name=tn.tune_study_name(study_name, row), storage=qs.storage).get_trials()
-
-
-def child_runs(experiment: str) -> list[tracking.RunSummary]:
-    return [r for r in tracking.find_runs(experiment=experiment) if r.tags.get(T.KIND) == T.TRIAL_KIND]
-
-
-def assert_states_match(trials: list[optuna.trial.FrozenTrial], runs: list[tracking.RunSummary]) -> None:
-    """Every counted finished trial has exactly one child run per seed, tagged with its number and
-    state, with the matching MLflow status; every other child run belongs to a released trial."""
-    by_trial: dict[str, list[tracking.RunSummary]] = {}
-    for r in runs:
-        by_trial.setdefault(r.tags[T.TRIAL], []).append(r)
-    real = [t for t in trials if tn.counted(t) and t.state.is_finished()]
-    for t in real:
-        rs = by_trial.get(str(t.number), [])
-        assert len(rs) == 1, (t.number, t.state, [(r.run_id, r.status) for r in rs])
-        assert rs[0].tags[T.TRIAL_STATE] == t.state.name
-        assert rs[0].status == STATUS[t.state.name]
-        for k, v in t.params.items():
-            assert rs[0].tags[f"{T.PARAM_PREFIX}{k}"] == str(v)
-    released = {str(t.number) for t in trials if t.user_attrs.get(tn.A_OUTCOME) == tn.RELEASED}
-    stray = set(by_trial) - {str(t.number) for t in real} - released
-    assert not stray, stray
-    for n in released & set(by_trial):  # a run left by a dead worker that could not be resumed
-        assert all(r.status == "FAILED" for r in by_trial[n])
-
-
-# --------------------------------------------------------------------------- pure parts
-def test_distributions_cover_every_kind(tmp_path: Path) -> None:
-    spec = yaml.safe_load(STUDY.format(name="d", epochs=2, n_trials=3, pruner="none"))
-    spec["tune"]["space"] = {
-        "loss.temperature": {"low": 0.01, "high": 0.5, "log": True},
-        "loss.hyp_curvature": {"low": 0.05, "high": 0.5, "step": 0.05},
-        "model.clusters": {"type": "int", "low": 12, "high": 24, "step": 4},
-        "loss.infonce": {"choices": ["one_way", "symmetric"]},
-    }
-    study = parse_study(spec, path=tmp_path / "d.yaml")
-    d = tn.distributions(study.spec.tune.space)
-    assert isinstance(d["loss.temperature"], optuna.distributions.FloatDistribution) and d["loss.temperature"].log
-    assert d["loss.hyp_curvature"].step == 0.05
-    assert isinstance(d["model.clusters"], optuna.distributions.IntDistribution) and d["model.clusters"].step == 4
-    assert d["loss.infonce"].choices == ("one_way", "symmetric")
-    target = tn.targets(study)[0]
-    cfg = tn.trial_config(target.base, params={"loss.temperature": 0.2, "model.clusters": 12}, seed=1000)
-    assert (cfg.loss.temperature, cfg.model.clusters, cfg.train.seed) == (0.2, 12, 1000)
-    assert cfg.loss.euc_weight == 1  # the row's own values stay
-    # the row's values inside the space are enqueued as the default trial; outside: no default
-    assert target.base.model.clusters not in range(12, 25)
-    assert tn.default_params(target.base, space=d) is None
-    inside = {k: v for k, v in d.items() if k != "model.clusters"}
-    assert tn.default_params(target.base, space=inside) == {
-        "loss.temperature": target.base.loss.temperature, "loss.hyp_curvature": target.base.loss.hyp_curvature,
-        "loss.infonce": target.base.loss.infonce}
-
-
-def test_tuning_seeds_must_differ_and_objective_is_val(tmp_path: Path) -> None:
-    spec = yaml.safe_load(STUDY.format(name="s", epochs=2, n_trials=3, pruner="none"))
-    spec["tune"]["seeds"] = [1]
-    with pytest.raises(ConfigError, match="tune.seeds"):
-        tn.targets(parse_study(spec, path=tmp_path / "s.yaml"))
-    spec["tune"]["seeds"] = [1000]
-    spec["tune"]["objective"] = "test/recall@1"
-    with pytest.raises(ConfigError, match="validation metric"):
-        tn.targets(parse_study(spec, path=tmp_path / "s.yaml"))
+from orchestrator.study import load_study
 
 
 def test_live_view_shows_trials_and_best_so_far() -> None:
@@ -235,7 +113,7 @@ def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest
     try:
         while time.time() < deadline:
             time.sleep(0.5)
-            if not (env / "mlruns" / "queue" / "kk.journal").exists():
+            if not (env / "mlruns" / "queue" / "kk.tune.journal").exists():
                 continue
             try:
                 trials = optuna_trials("kk")
@@ -275,35 +153,6 @@ def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest
     assert_states_match(trials, runs)
     # one MLflow run for the killed trial and its retry (reopened, not a second run)
     assert len([r for r in runs if r.tags[T.TRIAL_KEY] == key]) == 1
-
-
-def test_cli_tune_and_best_write_row(env: Path) -> None:
-    from orchestrator.cli.main import app
-
-    path = write_study(env, name="cc", n_trials=4, epochs=2, pruner="none")
-    before = path.read_text()
-    runner = CliRunner()
-    r = runner.invoke(app, ["tune", "run", str(path), "--n-trials", "4", "--run-fn", RUN_FN, "-q"])
-    assert r.exit_code == 0, r.output
-    assert "tune:cc:full: 4 trials" in r.output
-    r = runner.invoke(app, ["tune", "best", str(path)])
-    assert r.exit_code == 0, r.output
-    best = tn.best_params(load_study(path))[0]
-    assert f"best trial {best.number}" in r.output and "euc_weight" in r.output
-    r = runner.invoke(app, ["tune", "best", str(path), "--write-row", "full-tuned"])
-    assert r.exit_code == 0, r.output
-    after = path.read_text()
-    assert after.startswith(before.split("# the search")[0].rstrip("\n"))  # head of the file unchanged
-    assert "# the baseline" in after and "# the search" in after  # comments kept
-    study = load_study(path)
-    assert list(study.rows) == ["none", "full", "full-tuned"]
-    cfg = study.runs_of("full-tuned")[0].config
-    for k, v in best.params.items():
-        section, name = k.split(".")
-        assert getattr(getattr(cfg, section), name) == pytest.approx(v)
-    assert [r.seed for r in study.runs_of("full-tuned")] == [0, 1]  # the reporting seeds
-    r = runner.invoke(app, ["tune", "best", str(path), "--write-row", "full-tuned"])
-    assert r.exit_code != 0 and "exists already" in str(r.exception or r.output)
 
 
 # --------------------------------------------------------------------------- PostgreSQL
