@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
-import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/orchestrator: the shared dataset writer
+from protocol_world import write_dataset  # noqa: E402
 
 from models.config import ModelConfig
 from orchestrator.config import DataConfig
 from orchestrator.data.datasets import IMAGE_STD, build_datasets
 from orchestrator.data.resize import aspect_differs, check_aspect, fit_image
-from orchestrator.data.splits import assign_roles
 from orchestrator.errors import ConfigError, DataError
 
 
@@ -72,26 +74,6 @@ def test_fit_image_refuses_an_aspect_change_without_a_mode():
     assert fit_image(_bands(40, 80), size=(20, 40), mode="error").shape == (20, 40, 3)
 
 
-def _dataset(root: Path, *, stored: tuple[int, int], frames: int = 16, spacing: float = 0.8) -> Path:
-    """A prepared dataset, frames `spacing` m apart with roles from the real 3 m split."""
-    rng = np.random.default_rng(0)
-    sequences = {}
-    for s, (name, split) in enumerate({"a": "train", "b": "train", "v": "val", "t": "test"}.items()):
-        (root / name).mkdir(parents=True)
-        positions = np.stack([np.arange(frames) * spacing + 1000.0 * s, np.zeros(frames)], axis=1)
-        roles = assign_roles(positions=positions, spacing=3.0)
-        lines = ["frame,east,north,role,image,submap"]
-        for f in range(frames):
-            cv2.imwrite(str(root / name / f"{f}.png"), rng.integers(0, 256, (*stored, 3), dtype=np.uint8))
-            rng.normal(size=(200, 4)).astype(np.float32).tofile(root / name / f"{f}.bin")
-            lines.append(f"{f},{positions[f, 0]},{positions[f, 1]},{roles[f]},{name}/{f}.png,{name}/{f}.bin")
-        (root / name / "index.csv").write_text("\n".join(lines) + "\n")
-        sequences[name] = {"split": split, "frames": frames}
-    (root / "dataset.yaml").write_text(yaml.safe_dump({"format": "i2ploc-prepared/1", "source": "synthetic",
-                                                       "image_size": list(stored), "sequences": sequences}))
-    return root
-
-
 MODEL = ModelConfig(image_size=(16, 32), patch_size=8, point_tokens=16, group_size=8)
 
 
@@ -100,7 +82,7 @@ def _data(root: Path, **kw) -> DataConfig:
 
 
 def test_build_datasets_refuses_a_silent_aspect_change_and_applies_a_mode(tmp_path: Path):
-    root = _dataset(tmp_path / "wide", stored=(16, 64), frames=6)  # aspect 4, the model's 2
+    root = write_dataset(tmp_path / "wide", stored=(16, 64), frames=6)  # aspect 4, the model's 2
     with pytest.raises(ConfigError, match="16x64.*16x32"):
         build_datasets(data=_data(root), model=MODEL, seed=0)
     with pytest.raises(ConfigError, match="augment_yaw"):
@@ -117,7 +99,7 @@ def test_build_datasets_refuses_a_silent_aspect_change_and_applies_a_mode(tmp_pa
 
 
 def test_train_frames_queries_keeps_the_3m_query_frames_about_a_quarter(tmp_path: Path):
-    root = _dataset(tmp_path / "ds", stored=(16, 32), frames=41)
+    root = write_dataset(tmp_path / "ds", stored=(16, 32), frames=41)
     every = build_datasets(data=_data(root), model=MODEL, seed=0).train
     queries = build_datasets(data=_data(root, train_frames="queries"), model=MODEL, seed=0).train
     assert len(every) == 82
@@ -127,6 +109,6 @@ def test_train_frames_queries_keeps_the_3m_query_frames_about_a_quarter(tmp_path
 
 
 def test_train_frames_queries_without_any_query_is_a_data_error(tmp_path: Path):
-    root = _dataset(tmp_path / "ds", stored=(16, 32), frames=3)  # 1.6 m in all: no query anywhere
+    root = write_dataset(tmp_path / "ds", stored=(16, 32), frames=3)  # 1.6 m in all: no query anywhere
     with pytest.raises(DataError, match="train_frames=queries"):
         build_datasets(data=_data(root, train_frames="queries"), model=MODEL, seed=0)
