@@ -1,0 +1,111 @@
+"""orchestrator.workers on a real Optuna journal storage and real processes: leases, the heartbeat,
+the stale sweep and the signal handling both the study queue and the tuner rely on."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.storages.journal import JournalFileBackend, JournalStorage
+from optuna.trial import TrialState
+
+from orchestrator import workers as w
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def study(tmp_path: Path) -> optuna.Study:
+    storage = JournalStorage(JournalFileBackend(str(tmp_path / "w.journal")))
+    return optuna.create_study(study_name="w", storage=storage)
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_leased_trial_is_live_until_its_pid_dies(study: optuna.Study) -> None:
+    trial = study.ask()
+    w.lease(study._storage, trial._trial_id, worker="me", host="here", native=False)
+    frozen = study._storage.get_trial(trial._trial_id)
+    assert frozen.user_attrs[w.A_PID] == os.getpid() and frozen.user_attrs[w.A_WORKER] == "me"
+    assert not w.is_stale(frozen, host="here", grace_s=60)
+    assert w.release_stale(study, host="here", grace_s=60) == []
+    study._storage.set_trial_user_attr(trial._trial_id, w.A_PID, _dead_pid())  # as after kill -9
+    [released] = w.release_stale(study, host="here", grace_s=60)
+    assert released.number == trial.number
+    after = study._storage.get_trial(trial._trial_id)
+    assert after.state == TrialState.FAIL and after.user_attrs[w.A_OUTCOME] == w.RELEASED
+    assert w.release_stale(study, host="here", grace_s=60) == []  # released once
+
+
+def test_another_hosts_lease_goes_stale_only_after_the_grace(study: optuna.Study) -> None:
+    trial = study.ask()
+    w.lease(study._storage, trial._trial_id, worker="far", host="elsewhere", native=False)
+    frozen = study._storage.get_trial(trial._trial_id)
+    now = frozen.user_attrs[w.A_BEAT]
+    assert not w.is_stale(frozen, host="here", grace_s=60, now=now + 59)
+    assert w.is_stale(frozen, host="here", grace_s=60, now=now + 61)
+
+
+def test_heartbeat_thread_refreshes_the_lease(study: optuna.Study) -> None:
+    trial = study.ask()
+    w.lease(study._storage, trial._trial_id, worker="me", host="here", native=False)
+    first = study._storage.get_trial(trial._trial_id).user_attrs[w.A_BEAT]
+    with w.heartbeat(study._storage, trial._trial_id, every=0.05, native=False):
+        time.sleep(0.4)
+    assert study._storage.get_trial(trial._trial_id).user_attrs[w.A_BEAT] > first
+
+
+def test_pid_alive_sees_a_zombie_as_gone() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.time() + 10
+    while time.time() < deadline and w.pid_alive(proc.pid):  # exits, stays a zombie until waited for
+        time.sleep(0.05)
+    assert not w.pid_alive(proc.pid)
+    proc.wait()
+    assert w.pid_alive(os.getpid())
+
+
+def test_two_terminations_end_the_worker_once_without_a_race_error() -> None:
+    """The launcher's SIGTERM and the terminal's SIGINT arrive together: one KeyboardInterrupt, a
+    clean-up that the second signal does not cut short, no 'Signal 15 ignored due to race condition'."""
+    code = (
+        "import signal, sys, time\n"
+        "from orchestrator.workers import raise_interrupt\n"
+        "signal.signal(signal.SIGTERM, raise_interrupt)\n"
+        "signal.signal(signal.SIGINT, raise_interrupt)\n"
+        "print('ready', flush=True)\n"
+        "try:\n"
+        "    time.sleep(30)\n"
+        "except KeyboardInterrupt:\n"
+        "    time.sleep(0.5)  # the clean-up, during which the second signal arrives\n"
+        "    print('cleaned up', flush=True)\n"
+    )
+    for _ in range(3):  # the race needs both signals pending at once: try it a few times
+        proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        time.sleep(0.2)  # inside the sleep
+        os.kill(proc.pid, signal.SIGTERM)
+        os.kill(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0 and "cleaned up" in out, err
+        assert "race condition" not in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("devices, workers, expected", [(None, 2, None), ("cpu", 3, ["cpu"] * 3)])
+def test_devices_and_threads_split_the_machine(devices: str | None, workers: int, expected: list[str] | None,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")  # no GPU visible: every worker on the CPU
+    slots = w.parse_devices(devices, workers=workers)
+    assert slots == (expected or ["cpu"] * workers)
+    assert w.cpu_threads(len(slots)) == max(1, len(os.sched_getaffinity(0)) // len(slots))
