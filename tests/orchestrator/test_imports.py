@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("orchestrator", "models")
 
@@ -101,6 +103,7 @@ def test_the_cycle_check_finds_a_cycle() -> None:
     assert _cycle({"a": {"b"}, "b": set()}) is None
 
 
+@pytest.mark.slow  # imports torch, mlflow, optuna, open3d once (~10-60 s); the static check above runs by default
 def test_every_module_imports_alone() -> None:
     code = (
         "import importlib, sys\n"
