@@ -1,7 +1,9 @@
 """No import cycles: arrows between the project's modules go one way (ARCHITECTURE.md, by level).
 
-Two checks. The static one reads every module's import-time imports (module level, outside
-functions and `if TYPE_CHECKING:`) and fails naming the cycle. The dynamic one imports every
+Three checks. The static ones read every module's imports and fail naming the cycle: the
+import-time imports (module level, outside functions and `if TYPE_CHECKING:`) of every project
+module, and within the orchestrator also the imports inside functions (a lazy import that
+points up a level is a cycle by design even when it never fails at run time). The dynamic one imports every
 module on its own in a fresh interpreter, with no project module loaded before it, so an order
 that only works because something else was imported first fails too. Third-party packages
 (torch, mlflow) stay loaded between modules: they are not ours and importing them once keeps the
@@ -32,8 +34,8 @@ def _modules() -> dict[str, Path]:
     return out
 
 
-def _import_time_imports(path: Path, *, module: str, known: set[str]) -> set[str]:
-    """The project modules `module` imports when it is imported (not inside functions)."""
+def _import_time_imports(path: Path, *, module: str, known: set[str], lazy: bool = False) -> set[str]:
+    """The project modules `module` imports when it is imported (with `lazy`: also inside functions)."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found: set[str] = set()
@@ -50,7 +52,10 @@ def _import_time_imports(path: Path, *, module: str, known: set[str]) -> set[str
                     base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
                 found.add(base)
                 found.update(f"{base}.{a.name}" for a in node.names)  # `from pkg import submodule`
-            elif isinstance(node, ast.If | ast.Try | ast.With):
+            elif isinstance(node, ast.ClassDef) or (lazy and isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)):
+                visit(node.body)  # a class body runs at import time; a function body when called
+            elif isinstance(node, ast.If | ast.Try | ast.With | ast.For | ast.While) or (
+                    lazy and isinstance(node, ast.stmt) and hasattr(node, "body")):
                 for block in ("body", "orelse", "finalbody", "handlers"):
                     for sub in getattr(node, block, []):
                         visit(sub.body if isinstance(sub, ast.ExceptHandler) else [sub])
@@ -86,16 +91,25 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-def test_no_import_cycle_between_project_modules() -> None:
-    modules = _modules()
+def _graph(*, lazy: bool, only: str | None = None) -> dict[str, set[str]]:
+    modules = {k: v for k, v in _modules().items() if only is None or k.split(".")[0] == only}
     known = set(modules)
     graph = {}
     for name, path in modules.items():
-        deps = _import_time_imports(path, module=name, known=known)
+        deps = _import_time_imports(path, module=name, known=known, lazy=lazy)
         # a package's __init__ is imported before its submodules: importing a submodule means its parents too
         graph[name] = {d for d in deps if not name.startswith(d + ".")}
-    cycle = _cycle(graph)
+    return graph
+
+
+def test_no_import_cycle_between_project_modules() -> None:
+    cycle = _cycle(_graph(lazy=False))
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def test_orchestrator_imports_point_down_even_inside_functions() -> None:
+    cycle = _cycle(_graph(lazy=True, only="orchestrator"))
+    assert cycle is None, "import cycle (counting imports inside functions): " + " -> ".join(cycle or [])
 
 
 def test_the_cycle_check_finds_a_cycle() -> None:
