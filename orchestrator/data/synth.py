@@ -3,15 +3,24 @@
 Why it exists: no real dataset can be downloaded here, so a first run needs a world of its own.
 The task it poses must be honest (learnable, and solvable only by matching the geometry of the
 same place in both modalities):
-- appearance is place-agnostic: every surface draws its colour from palettes shared by the whole
-  city (facades, cars, greens), window grids are periodic in world coordinates;
+- places differ by geometry both sensors see: each road side is a sequence of zones 25-80 m long
+  (brick terraces, detached houses with gardens, long set-back halls behind a fence, parks with
+  tree rows and hedges, walls, parking lots, open land); the LiDAR sees their footprints, trunks
+  and cars (its top beam is +2 deg, so only the lowest metres of a facade), the camera the same
+  outlines, gaps and distances;
+- appearance is place-agnostic but tied to geometry: every surface draws its colour from
+  palettes shared by the whole city, one per zone kind (a colour says "terrace" or "hall",
+  never which one), window grids are periodic in world coordinates;
 - depth is visible in the image: Lambertian shading by the surface normal under one sun per
   sequence, plus atmospheric falloff towards the horizon colour, so building outlines, setbacks
   and gaps in the picture are the same structures the LiDAR sees.
 
 Each sequence is its own small world: a closed road loop with curves (driven 1.25 times, so the
-start is revisited), straight cross streets making junctions, buildings of varied footprint and
-height with gaps, poles, trees, parked cars; an "urban" and a sparser "highway" style.
+start is revisited), straight cross streets making junctions, zones along every road, poles,
+street trees, parked cars; an "urban" and a sparser "highway" style (alternating by sequence).
+Training worlds can be many and short (distinct places are what a model learns from) while the
+evaluation worlds are long (`eval_frames`: enough queries, and a loop long enough that a random
+guess rarely lands within 20 m).
 
 Sensors use the real KITTI-360 rig (orchestrator.data.rig): two MEI fisheyes (image_02 left,
 image_03 right, optionally rendered downscaled with a correspondingly scaled calibration), a
@@ -91,6 +100,43 @@ RENDER_PRESETS: dict[str, RenderSpec] = {
 
 
 @dataclass(frozen=True)
+class Zone:
+    """What lines a stretch of one road side. Places are told apart by the sequence of zones
+    along the road (both sensors see it: facade lines, tree rows, car rows, walls and gaps), and
+    every zone kind has its own facade/wall palette shared by the whole city, so colour carries
+    the same geometric fact in every street (a brick terrace is near and continuous, a grey hall
+    long and set back) but never names a place."""
+
+    name: str
+    palette: tuple[int, ...]  # indices into FACADES (buildings) or WALL_COLOURS (walls)
+    frontage: tuple[float, float] = (0.0, 0.0)  # building length along the road (0: no buildings)
+    depth: tuple[float, float] = (0.0, 0.0)
+    setback: tuple[float, float] = (0.0, 0.0)  # from the carriageway edge + sidewalk
+    height: tuple[float, float] = (0.0, 0.0)
+    gap: tuple[float, float] = (0.0, 0.0)  # metres between neighbouring buildings
+    tree_rows: tuple[float, ...] = ()  # offsets of tree rows behind the paved edge
+    tree_spacing: float = 0.0  # mean metres between trees within a row
+    wall_height: float = 0.0  # a continuous wall along the edge (0: none)
+    hedge: bool = False  # a green hedge along the edge
+    fence: bool = False  # a metal fence along the edge (thin: mostly the LiDAR sees it)
+    car_rows: int = 0  # rows of cars parked on a lot beside the road
+
+
+ZONES: dict[str, Zone] = {
+    "terrace": Zone(name="terrace", palette=(0, 1, 2), frontage=(8.0, 18.0), depth=(9.0, 15.0), setback=(0.0, 1.0),
+                    height=(12.0, 26.0), gap=(0.0, 1.0)),
+    "houses": Zone(name="houses", palette=(3, 4), frontage=(7.0, 11.0), depth=(7.0, 10.0), setback=(3.0, 7.0),
+                   height=(4.5, 8.0), gap=(5.0, 11.0), tree_rows=(1.5,), tree_spacing=14.0),
+    "industrial": Zone(name="industrial", palette=(5, 6), frontage=(26.0, 45.0), depth=(15.0, 28.0),
+                       setback=(7.0, 14.0), height=(5.0, 10.0), gap=(6.0, 15.0), fence=True),
+    "park": Zone(name="park", palette=(), tree_rows=(1.5, 6.5, 11.5), tree_spacing=6.0, hedge=True),
+    "open": Zone(name="open", palette=()),
+    "parking": Zone(name="parking", palette=(), car_rows=3),
+    "wall": Zone(name="wall", palette=(0, 1), wall_height=2.6),
+}
+
+
+@dataclass(frozen=True)
 class Style:
     name: str
     half_width: float  # carriageway half width (m)
@@ -98,12 +144,9 @@ class Style:
     sidewalk: float  # raised sidewalk width (0: none)
     aspect: tuple[float, float]  # loop elongation range
     cross_roads: tuple[int, int]  # number of straight cross streets (inclusive range)
-    building_gap_prob: float  # chance that a lot stays empty
-    frontage: tuple[float, float]
-    depth: tuple[float, float]
-    setback: tuple[float, float]  # from the carriageway edge + sidewalk
-    height: tuple[float, float]
-    tree_spacing: float  # mean metres between roadside trees (per side)
+    zones: dict[str, float]  # zone kind -> probability of a stretch being of that kind
+    zone_length: tuple[float, float]  # metres of road a zone lines
+    street_trees: float  # mean metres between trees at the sidewalk edge in building zones (0: none)
     pole_spacing: float  # street lights, one side
     car_prob: float  # chance per 7 m of parking lane that a car is parked
     guard_rail: bool
@@ -112,19 +155,21 @@ class Style:
 
 STYLES: dict[str, Style] = {
     "urban": Style(name="urban", half_width=5.5, lane_offset=1.9, sidewalk=3.0, aspect=(1.0, 1.6),
-                   cross_roads=(2, 3), building_gap_prob=0.15, frontage=(8.0, 26.0), depth=(8.0, 18.0),
-                   setback=(0.0, 3.0), height=(6.0, 24.0), tree_spacing=22.0, pole_spacing=30.0,
-                   car_prob=0.35, guard_rail=False, fog=(70.0, 100.0)),
+                   cross_roads=(2, 3), zones={"terrace": 0.34, "houses": 0.2, "park": 0.14, "parking": 0.1,
+                                              "wall": 0.1, "industrial": 0.06, "open": 0.06},
+                   zone_length=(25.0, 60.0), street_trees=24.0, pole_spacing=30.0, car_prob=0.3,
+                   guard_rail=False, fog=(45.0, 65.0)),
     "highway": Style(name="highway", half_width=7.5, lane_offset=3.75, sidewalk=0.0, aspect=(2.0, 3.0),
-                     cross_roads=(1, 2), building_gap_prob=0.55, frontage=(15.0, 45.0), depth=(12.0, 30.0),
-                     setback=(6.0, 30.0), height=(4.0, 11.0), tree_spacing=5.0, pole_spacing=40.0,
-                     car_prob=0.0, guard_rail=True, fog=(110.0, 160.0)),
+                     cross_roads=(1, 2), zones={"open": 0.3, "park": 0.28, "industrial": 0.22, "houses": 0.1,
+                                                "wall": 0.1},
+                     zone_length=(30.0, 80.0), street_trees=0.0, pole_spacing=40.0, car_prob=0.0,
+                     guard_rail=True, fog=(70.0, 100.0)),
 }
 
 
 # --------------------------------------------------------------------------- materials
-# One table for every city: (albedo RGB, LiDAR reflectance, has windows). Buildings and cars pick
-# their colour from a shared palette at random, so a colour never identifies a place.
+# One table for every city: (albedo RGB, LiDAR reflectance, has windows). Colours come from
+# palettes shared by the whole city (per zone kind, see Zone), so a colour never identifies a place.
 @dataclass(frozen=True)
 class Material:
     rgb: tuple[float, float, float]
@@ -132,8 +177,10 @@ class Material:
     windows: bool = False
 
 
-FACADES = [(0.78, 0.72, 0.60), (0.62, 0.62, 0.62), (0.62, 0.34, 0.26), (0.88, 0.86, 0.82),
-           (0.80, 0.64, 0.34), (0.56, 0.62, 0.68), (0.45, 0.36, 0.30), (0.38, 0.38, 0.40)]
+# terrace: sandstone, brick, dark brown; houses: white, cream; industrial: blue-grey, dark grey.
+FACADES = [(0.80, 0.64, 0.34), (0.62, 0.30, 0.22), (0.45, 0.36, 0.30), (0.90, 0.88, 0.84),
+           (0.82, 0.76, 0.62), (0.52, 0.60, 0.70), (0.36, 0.37, 0.40)]
+WALL_COLOURS = [(0.86, 0.78, 0.30), (0.70, 0.70, 0.66)]  # yellow render, concrete
 CAR_PAINTS = [(0.85, 0.85, 0.85), (0.15, 0.15, 0.16), (0.55, 0.10, 0.10), (0.20, 0.28, 0.50),
               (0.60, 0.60, 0.62), (0.30, 0.35, 0.30)]
 GREENS = [(0.20, 0.38, 0.16), (0.28, 0.44, 0.18), (0.16, 0.30, 0.14)]
@@ -142,17 +189,19 @@ MATERIALS: list[Material] = [
     Material(rgb=(0.24, 0.24, 0.26), reflectance=0.12),  # 1 asphalt
     Material(rgb=(0.58, 0.57, 0.54), reflectance=0.28),  # 2 sidewalk / curb
     Material(rgb=(0.30, 0.28, 0.27), reflectance=0.20),  # 3 roof
-    Material(rgb=(0.45, 0.46, 0.48), reflectance=0.65),  # 4 metal (poles, guard rails)
+    Material(rgb=(0.45, 0.46, 0.48), reflectance=0.65),  # 4 metal (poles, guard rails, fences)
     Material(rgb=(0.33, 0.24, 0.16), reflectance=0.30),  # 5 bark
     Material(rgb=(0.12, 0.13, 0.15), reflectance=0.10),  # 6 car glass / tyres
     *[Material(rgb=c, reflectance=0.45) for c in GREENS],  # 7.. foliage (bright in near-IR)
     *[Material(rgb=c, reflectance=0.25 + 0.03 * i, windows=True) for i, c in enumerate(FACADES)],
     *[Material(rgb=c, reflectance=0.70) for c in CAR_PAINTS],
+    *[Material(rgb=c, reflectance=0.35) for c in WALL_COLOURS],
 ]
 M_GROUND, M_ASPHALT, M_SIDEWALK, M_ROOF, M_METAL, M_BARK, M_GLASS = range(7)
 M_GREEN0 = 7
 M_FACADE0 = M_GREEN0 + len(GREENS)
 M_CAR0 = M_FACADE0 + len(FACADES)
+M_WALL0 = M_CAR0 + len(CAR_PAINTS)
 _ALBEDO = np.array([m.rgb for m in MATERIALS], dtype=np.float32)
 _REFLECT = np.array([m.reflectance for m in MATERIALS], dtype=np.float32)
 _WINDOWS = np.array([m.windows for m in MATERIALS], dtype=bool)
@@ -371,12 +420,12 @@ def _footprint(*, center: np.ndarray, t: np.ndarray, n: np.ndarray, length: floa
     return center + (u.ravel() * length)[:, None] * t + (v.ravel() * depth)[:, None] * n
 
 
-def _building(*, mb: MeshBuilder, rng: np.random.Generator, style: Style, center: np.ndarray, t: np.ndarray,
+def _building(*, mb: MeshBuilder, rng: np.random.Generator, zone: Zone, center: np.ndarray, t: np.ndarray,
               n: np.ndarray, side: float, length: float, depth: float, clear: Callable[..., bool],
               paved: float) -> None:
     """A box facing the street, sometimes with a wing behind (L / T footprints) or a set-back top storey."""
-    height = float(rng.uniform(*style.height))
-    mat = M_FACADE0 + int(rng.integers(len(FACADES)))
+    height = float(rng.uniform(*zone.height))
+    mat = M_FACADE0 + zone.palette[int(rng.integers(len(zone.palette)))]
     yaw = float(np.arctan2(t[1], t[0]))
     mb.box(center=tuple(center), size=(length, depth, height), yaw=yaw, walls=mat, top=M_ROOF)
     if rng.random() < 0.3:
@@ -390,15 +439,27 @@ def _building(*, mb: MeshBuilder, rng: np.random.Generator, style: Style, center
                yaw=yaw, z0=height, walls=mat, top=M_ROOF)
 
 
+def _tree(*, mb: MeshBuilder, rng: np.random.Generator, c: np.ndarray) -> None:
+    trunk = float(rng.uniform(1.8, 3.2))
+    crown = float(rng.uniform(1.4, 3.0))
+    mb.box(center=tuple(c), size=(0.35, 0.35, trunk + crown * 0.5), yaw=0.0, walls=M_BARK, top=M_BARK)
+    mb.blob(center=(c[0], c[1], trunk + crown * 0.8), radii=(crown, crown, crown * 1.15),
+            material=M_GREEN0 + int(rng.integers(len(GREENS))))
+
+
 def _furnish_road(*, mb: MeshBuilder, rng: np.random.Generator, style: Style, road: Road, index: int,
                   clear: Callable[..., bool], paved: float,
                   placed: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> None:
-    """Buildings (with gaps, wings and setbacks), trees, poles and parked cars along both sides.
-    `placed` holds the lots of every road so far (centre, axes, half sizes, footprint samples)."""
+    """Both sides of a road as a sequence of zones (Zone: buildings with gaps, wings and setbacks,
+    tree rows, walls, hedges, fences, parking lots), plus street lights and parked cars.
+    `placed` holds the footprints of every road so far (centre, axes, half sizes, footprint samples)."""
     pts = road.points
     tang, norm = road.frames()
     s_all = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
     length = s_all[-1]
+    kinds = list(style.zones)
+    weights = np.array([style.zones[k] for k in kinds])
+    weights = weights / weights.sum()
 
     def at(s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         j = int(np.clip(np.searchsorted(s_all, s), 0, len(pts) - 1))
@@ -418,45 +479,98 @@ def _furnish_road(*, mb: MeshBuilder, rng: np.random.Generator, style: Style, ro
         near = np.flatnonzero(np.linalg.norm(centres - c, axis=1) < radii + np.hypot(*half))
         return any(inside(foot, *placed[j][:3]) or inside(placed[j][3], c, axes, half) for j in near)
 
-    for side in (1.0, -1.0):
-        s = float(rng.uniform(0, 10))
-        while s < length:
-            front = float(rng.uniform(*style.frontage))
-            if rng.random() < style.building_gap_prob:
-                s += float(rng.uniform(4.0, 20.0))
-                continue
-            depth = float(rng.uniform(*style.depth))
-            setback = float(rng.uniform(*style.setback))
+    def place(*, s: float, side: float, along: float, across: float, offset: float) -> tuple | None:
+        """A free footprint of (along x across) metres, its near edge `offset` behind the paved edge."""
+        p, t, n = at(s + along / 2)
+        c = p + side * (paved + offset + across / 2) * n
+        foot = _footprint(center=c, t=t, n=n, length=along, depth=across)
+        axes, half = np.vstack([t, n]), np.array([along / 2 + 0.5, across / 2 + 0.5])
+        if overlaps(foot, c, axes, half) or not clear(foot, margin=paved - 1.0):
+            return None
+        placed.append((c, axes, half, foot))
+        return c, t, n
+
+    def edge(*, s0: float, s1: float, side: float, offset: float, height: float, width: float,
+             walls: int, z0: float = 0.0) -> None:
+        """A continuous strip (wall, hedge, fence) along the road edge, in 6 m pieces that skip junctions."""
+        s = s0
+        while s + 2.0 < s1:
+            piece = min(6.0, s1 - s)
+            got = place(s=s, side=side, along=piece, across=width, offset=offset)
+            if got is not None:
+                c, t, _ = got
+                mb.box(center=tuple(c), size=(piece + 0.05, width, height), yaw=float(np.arctan2(t[1], t[0])),
+                       z0=z0, walls=walls, top=walls)
+            s += piece
+
+    def buildings(*, zone: Zone, s0: float, s1: float, side: float) -> None:
+        s = s0 + float(rng.uniform(0.0, 2.0))
+        while s < s1 - 4.0:
+            front = min(float(rng.uniform(*zone.frontage)), s1 - s)
+            depth = float(rng.uniform(*zone.depth))
+            setback = float(rng.uniform(*zone.setback))
             # A lot that collides with a road or a neighbour is retried narrower and further back
             # (curves squeeze the inner side), so streets stay lined instead of gapped at random.
             for shrink, back in ((1.0, 0.0), (0.65, 2.0), (0.4, 4.0)):
-                f_len = front * shrink
-                p, t, n = at(s + f_len / 2)
-                c = p + side * (paved + setback + back + depth / 2) * n
-                foot = _footprint(center=c, t=t, n=n, length=f_len, depth=depth)
-                axes, half = np.vstack([t, n]), np.array([f_len / 2 + 0.5, depth / 2 + 0.5])
-                if not overlaps(foot, c, axes, half) and clear(foot, margin=paved - 1.0):
-                    _building(mb=mb, rng=rng, style=style, center=c, t=t, n=n, side=side, length=f_len, depth=depth,
-                              clear=clear, paved=paved)
-                    placed.append((c, axes, half, foot))
-                    s += f_len + float(rng.uniform(0.0, 3.0))
+                got = place(s=s, side=side, along=front * shrink, across=depth, offset=setback + back)
+                if got is not None:
+                    c, t, n = got
+                    _building(mb=mb, rng=rng, zone=zone, center=c, t=t, n=n, side=side, length=front * shrink,
+                              depth=depth, clear=clear, paved=paved)
+                    s += front * shrink + float(rng.uniform(*zone.gap))
                     break
             else:
                 s += 4.0
 
-        # Trees on the verge / sidewalk edge, in stretches.
-        s = float(rng.uniform(0, style.tree_spacing))
-        while s < length:
-            p, _, n = at(s)
-            off = style.half_width + (style.sidewalk - 0.8 if style.sidewalk else rng.uniform(3.0, 14.0))
-            c = p + side * off * n
-            if clear(c[None], margin=style.half_width + 0.5):
-                trunk = float(rng.uniform(1.8, 3.2))
-                crown = float(rng.uniform(1.4, 3.0))
-                mb.box(center=tuple(c), size=(0.35, 0.35, trunk + crown * 0.5), yaw=0.0, walls=M_BARK, top=M_BARK)
-                mb.blob(center=(c[0], c[1], trunk + crown * 0.8), radii=(crown, crown, crown * 1.15),
-                        material=M_GREEN0 + int(rng.integers(len(GREENS))))
-            s += float(rng.exponential(style.tree_spacing)) + 3.0
+    def trees(*, zone: Zone, s0: float, s1: float, side: float) -> None:
+        for row in zone.tree_rows:
+            s = s0 + float(rng.uniform(0.0, zone.tree_spacing))
+            while s < s1:
+                p, _, n = at(s)
+                c = p + side * (paved + row + rng.uniform(-0.5, 0.5)) * n
+                if clear(c[None], margin=style.half_width + 0.5) and not overlaps(c[None], c, np.eye(2), np.array([1.0, 1.0])):
+                    _tree(mb=mb, rng=rng, c=c)
+                s += float(rng.exponential(zone.tree_spacing * 0.5)) + zone.tree_spacing * 0.5
+
+    def car_lot(*, zone: Zone, s0: float, s1: float, side: float) -> None:
+        # Cars parked nose to the road in rows 5 m apart, 2.7 m wide bays, most of them taken.
+        for row in range(zone.car_rows):
+            s = s0 + 1.0
+            while s < s1 - 3.0:
+                if rng.random() < 0.75:
+                    got = place(s=s, side=side, along=2.2, across=4.4, offset=1.0 + 5.5 * row)
+                    if got is not None:
+                        c, t, n = got
+                        yaw = float(np.arctan2(n[1], n[0]))
+                        paint = M_CAR0 + int(rng.integers(len(CAR_PAINTS)))
+                        mb.box(center=tuple(c), size=(4.3, 1.8, 0.85), yaw=yaw, z0=0.25, walls=paint, top=paint)
+                        mb.box(center=tuple(c - side * 0.3 * n), size=(2.3, 1.6, 0.55), yaw=yaw, z0=1.1,
+                               walls=M_GLASS, top=paint)
+                s += 2.7
+
+    for side in (1.0, -1.0):
+        s0 = float(rng.uniform(0, 10))
+        while s0 < length:
+            zone = ZONES[kinds[int(rng.choice(len(kinds), p=weights))]]
+            s1 = min(s0 + float(rng.uniform(*style.zone_length)), length)
+            if zone.frontage[1] > 0:
+                buildings(zone=zone, s0=s0, s1=s1, side=side)
+                if style.street_trees > 0:
+                    trees(zone=replace(zone, tree_rows=(-0.8,), tree_spacing=style.street_trees), s0=s0, s1=s1,
+                          side=side)
+            if zone.wall_height > 0:
+                colour = M_WALL0 + zone.palette[int(rng.integers(len(zone.palette)))]
+                edge(s0=s0, s1=s1, side=side, offset=0.6, height=zone.wall_height, width=0.35, walls=colour)
+            if zone.hedge and rng.random() < 0.5:
+                edge(s0=s0, s1=s1, side=side, offset=0.3, height=1.2, width=0.9,
+                     walls=M_GREEN0 + int(rng.integers(len(GREENS))))
+            if zone.fence:
+                edge(s0=s0, s1=s1, side=side, offset=1.0, height=1.8, width=0.06, walls=M_METAL)
+            if zone.tree_rows:
+                trees(zone=zone, s0=s0, s1=s1, side=side)
+            if zone.car_rows:
+                car_lot(zone=zone, s0=s0, s1=s1, side=side)
+            s0 = s1 + float(rng.uniform(2.0, 6.0))
 
         # Street lights on one side.
         if side > 0:
@@ -699,11 +813,17 @@ def sequence_style(*, index: int) -> Style:
     return STYLES["urban"] if index % 2 == 0 else STYLES["highway"]
 
 
-def default_splits(*, names: list[str]) -> dict[str, str]:
-    """The last two sequences are validation and test, the rest train (needs >= 3 sequences)."""
-    if len(names) < 3:
-        raise UserError(f"--sequences {len(names)}: a prepared dataset needs >= 3 sequences (train, val, test)")
-    return {**{n: "train" for n in names[:-2]}, names[-2]: "val", names[-1]: "test"}
+def default_splits(*, names: list[str], eval_sequences: int = 1) -> dict[str, str]:
+    """The last 2 x `eval_sequences` sequences are validation then test, the rest train (at least one).
+    With 2 per split and alternating styles, validation and test each hold one urban and one highway world."""
+    if eval_sequences < 1:
+        raise UserError(f"eval_sequences {eval_sequences}: must be >= 1")
+    e = eval_sequences
+    if len(names) < 2 * e + 1:
+        raise UserError(f"--sequences {len(names)}: a prepared dataset with {e} validation and {e} test "
+                        f"sequence(s) needs >= {2 * e + 1} sequences (train, val, test)")
+    return {**{n: "train" for n in names[:-2 * e]}, **{n: "val" for n in names[-2 * e:-e]},
+            **{n: "test" for n in names[-e:]}}
 
 
 def _pose_line(frame: int, m: np.ndarray) -> str:
@@ -790,9 +910,13 @@ def _tree_bytes(folder: Path) -> int:
 
 def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int | None = None,
                prepare: bool = True, panorama: str = "rendered", overwrite: bool = False,
-               workers: int = 0) -> SynthSummary:
+               workers: int = 0, eval_frames: int | None = None, eval_sequences: int = 1) -> SynthSummary:
     """Generate `sequences` worlds into out/raw (KITTI-360 layout) and, with `prepare`, the
-    prepared dataset in `out` (last two sequences = val, test).
+    prepared dataset in `out` (the last `eval_sequences` are test, the ones before them val).
+
+    `frames` per sequence (default: the preset's); `eval_frames` gives the val and test sequences
+    another length (many short training worlds = many distinct places, cheaply; long evaluation
+    worlds = enough queries). Without `prepare` there are no splits and every sequence has `frames`.
 
     out/raw appears only complete: it is built under a temporary name beside it and renamed.
     `workers` = processes rendering chunks of CHUNK_FRAMES frames and then preparing sequences
@@ -807,10 +931,13 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
         raise UserError(f"--panorama {panorama!r}: choose rendered or stitch for synthetic data")
     spec = RENDER_PRESETS[preset]
     n_frames = spec.frames if frames is None else frames
-    if n_frames < UNPOSED_HEAD + 2:
-        raise UserError(f"--frames {n_frames}: must be >= {UNPOSED_HEAD + 2}")
+    for what, value in (("--frames", n_frames), ("eval_frames", eval_frames)):
+        if value is not None and value < UNPOSED_HEAD + 2:
+            raise UserError(f"{what} {value}: must be >= {UNPOSED_HEAD + 2}")
     names = [SEQUENCE_NAME.format(i) for i in range(sequences)]
-    splits = default_splits(names=names) if prepare else {}
+    splits = default_splits(names=names, eval_sequences=eval_sequences) if prepare else {}
+    seq_frames = [eval_frames if eval_frames is not None and splits.get(n) in ("val", "test") else n_frames
+                  for n in names]
     out = Path(out)
     raw = out / "raw"
     for existing in (raw, out / "dataset.yaml") if prepare else (raw,):
@@ -821,28 +948,31 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
     partial = Path(tempfile.mkdtemp(dir=out, prefix=".raw.partial-"))
     try:
         rig.write_calibration(folder=partial / "calibration", fisheyes=sensors_for(preset=preset).fisheyes)
-        chunks = [_Chunk(index=i, start=a, stop=min(a + CHUNK_FRAMES, n_frames))
-                  for i in range(sequences) for a in range(0, n_frames, CHUNK_FRAMES)]
-        common = dict(raw=partial, preset=preset, frames=n_frames, seed=seed)
+        chunks = [_Chunk(index=i, start=a, stop=min(a + CHUNK_FRAMES, seq_frames[i]))
+                  for i in range(sequences) for a in range(0, seq_frames[i], CHUNK_FRAMES)]
+        common = dict(raw=partial, preset=preset, seed=seed)
         n_workers = min(len(chunks), workers or os.cpu_count() or 1)
         seconds = dict.fromkeys(range(sequences), 0.0)
         if n_workers == 1:
             for chunk in chunks:
-                seconds[chunk.index] += render_chunk(chunk=chunk, threads=0, **common)
-                _log_chunk(chunk, n_frames)
+                seconds[chunk.index] += render_chunk(chunk=chunk, threads=0, frames=seq_frames[chunk.index],
+                                                     **common)
+                _log_chunk(chunk, seq_frames[chunk.index])
         else:
             # spawn, not fork: open3d's thread pool may already be running in this process.
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
-                futures = [pool.submit(render_chunk, chunk=chunk, threads=1, **common) for chunk in chunks]
+                futures = [pool.submit(render_chunk, chunk=chunk, threads=1, frames=seq_frames[chunk.index], **common)
+                           for chunk in chunks]
                 try:
                     for chunk, fut in zip(chunks, futures, strict=True):
                         seconds[chunk.index] += fut.result()
-                        _log_chunk(chunk, n_frames)
+                        _log_chunk(chunk, seq_frames[chunk.index])
                 except BaseException:
                     pool.shutdown(cancel_futures=True)  # do not render what will be deleted
                     raise
-        summaries = [replace(write_poses(index=i, **common), seconds=seconds[i]) for i in range(sequences)]
+        summaries = [replace(write_poses(index=i, frames=seq_frames[i], **common), seconds=seconds[i])
+                     for i in range(sequences)]
         if raw.exists():
             old = Path(tempfile.mkdtemp(dir=out, prefix=".raw.old-"))
             os.replace(raw, old / "raw")

@@ -204,6 +204,57 @@ def test_styles_differ_urban_is_denser_than_highway() -> None:
     assert facade_triangles(urban) > 2 * facade_triangles(highway)
 
 
+def _facade_heights(world: synth.World) -> dict[int, float]:
+    """Median roof height of the buildings of each facade colour (FACADES index)."""
+    out = {}
+    for i in range(len(synth.FACADES)):
+        tris = world.triangles[world.materials == synth.M_FACADE0 + i]
+        if len(tris):
+            out[i] = float(np.median(world.vertices[tris].reshape(-1, 3)[:, 2].reshape(len(tris), 3).max(axis=1)))
+    return out
+
+
+def test_zones_line_the_roads_and_a_facade_colour_goes_with_its_zone_geometry() -> None:
+    # Colour is shared city-wide per zone kind, so it tells the camera what the LiDAR sees
+    # (a tall terrace at the sidewalk vs a low detached house), never which place it is.
+    world, _, _ = synth.world_for(preset="tiny", index=0, seed=0, frames=600)
+    heights = _facade_heights(world)
+    terrace = [heights[i] for i in synth.ZONES["terrace"].palette if i in heights]
+    houses = [heights[i] for i in synth.ZONES["houses"].palette if i in heights]
+    assert terrace and houses and min(terrace) > 1.5 * max(houses)
+    walls = np.isin(world.materials, synth.M_WALL0 + np.arange(len(synth.WALL_COLOURS)))
+    cars = (world.materials >= synth.M_CAR0) & (world.materials < synth.M_WALL0)
+    greens = (world.materials >= synth.M_GREEN0) & (world.materials < synth.M_FACADE0)
+    assert walls.sum() > 0 and cars.sum() > 0 and greens.sum() > 0
+    # Every zone kind's palette points at real materials of its own family.
+    for zone in synth.ZONES.values():
+        family = synth.WALL_COLOURS if zone.wall_height > 0 else synth.FACADES
+        assert all(0 <= i < len(family) for i in zone.palette)
+        assert (zone.frontage[1] > 0 or zone.wall_height > 0) == bool(zone.palette)
+
+
+def test_evaluation_worlds_can_be_longer_and_split_by_two(tmp_path) -> None:
+    # Many short training worlds, long validation / test worlds; 2 per split = one urban + one highway.
+    summary = synth.synthesize(out=tmp_path / "d", preset="tiny", sequences=5, seed=0, frames=5, eval_frames=7,
+                               eval_sequences=2, prepare=False, workers=1)
+    assert [s.frames for s in summary.sequences] == [5] * 5  # no splits without prepare: one length
+    splits = synth.default_splits(names=list("abcde"), eval_sequences=2)
+    assert splits == {"a": "train", "b": "val", "c": "val", "d": "test", "e": "test"}
+    assert {synth.sequence_style(index=i).name for i in (1, 2)} == {"urban", "highway"}
+    with pytest.raises(UserError, match="needs >= 5"):
+        synth.default_splits(names=list("abcd"), eval_sequences=2)
+
+
+@pytest.mark.slow  # renders and prepares 5 small sequences
+def test_prepared_evaluation_sequences_get_eval_frames(tmp_path) -> None:
+    summary = synth.synthesize(out=tmp_path / "d", preset="tiny", sequences=5, seed=0, frames=5, eval_frames=7,
+                               eval_sequences=2, workers=1)
+    assert [(summary.splits[s.name], s.frames) for s in summary.sequences] == [
+        ("train", 5), ("val", 7), ("val", 7), ("test", 7), ("test", 7)]
+    meta = yaml.safe_load((tmp_path / "d" / "dataset.yaml").read_text())
+    assert [v["frames"] for v in meta["sequences"].values()] == [5 - synth.UNPOSED_HEAD] + [7 - synth.UNPOSED_HEAD] * 4
+
+
 def test_bad_arguments_and_existing_output_are_user_errors(tmp_path, dataset) -> None:
     with pytest.raises(UserError, match="preset"):
         synth.synthesize(out=tmp_path / "x", preset="huge", sequences=1, seed=0, prepare=False)
