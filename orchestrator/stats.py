@@ -20,10 +20,14 @@ seeds of the per-seed statistic. Its error has three parts (a crossed seed x que
 
 How seeds are handled is where the small-k cases decide (numbers: tests/orchestrator/test_stats.py,
 simulation with a seed std of 2 points of R@1 and 300 queries of varying difficulty):
-- A bootstrap that also resamples the seeds cannot be calibrated with 2-5 seeds: 2 seeds have 3
-  distinct resamples, half of the draws repeat one seed, and a percentile interval has no notion of
-  the t_{k-1} tail. The seed part is therefore treated by its exact small-sample law, the scaled
-  chi-square with k - 1 degrees of freedom, and the query part by the bootstrap moments.
+- The plain two-level bootstrap (resample the seeds, and the same query indices for all of them,
+  percentile interval) counts each seed's binomial noise twice, once through the queries and again
+  through the seeds, and has no notion of the t_{k-1} tail (2 seeds have 3 distinct resamples). In
+  the simulation it covered 0.971 / 0.979 / 0.980 with 2 / 3 / 5 seeds (on the 0.98 edge), and its
+  paired version rejected a true null 0.022 / 0.022 / 0.011 of the time (1,000 replicates each):
+  calibrated by accident of two errors, and losing power. So the seed part is treated by its
+  exact small-sample law, the scaled chi-square with k - 1 degrees of freedom, and the query part
+  by the bootstrap moments with the residual counted once.
 - Interval: a generalised pivotal quantity, value - Z sqrt(A (k-1) / W + B) with Z ~ N(0, 1),
   W ~ chi^2_{k-1}, A = seed spread / k, B = the query part without the residual. A Welch-
   Satterthwaite t interval covered 0.88 at k = 2 (one degree of freedom mixed with a precise part

@@ -32,7 +32,15 @@ from orchestrator.report.load import (
     sequence_reports,
 )
 from orchestrator.report.metrics import F1_DEFINITIONS, MetricName, known_metrics, parse_metric, sequences
-from orchestrator.report.render import FORMATS, Format, metric_name, render, render_many, short, study_plot_inputs
+from orchestrator.report.render import (
+    FORMATS,
+    Format,
+    metric_name,
+    render,
+    render_many,
+    short,
+    study_plot_inputs,
+)
 
 __all__ = [
     "ALPHA", "F1_DEFINITIONS", "FORMATS", "MARKS", "MIN_SEEDS", "QUERIES_ARTIFACT", "Cell", "Format", "MetricName",
