@@ -26,7 +26,15 @@ from models.transformer import (
 
 
 class MiniPointNet(nn.Module):
-    """Shared over groups: per point 3->w0 (BN, ReLU) ->w1, max, concat, ->w2 (BN, ReLU) ->w3, max, ->dim."""
+    """Shared over groups: per point 3->w0 (BN, ReLU) ->w1, max, concat, ->w2 (BN, ReLU) ->w3, max, ->dim.
+
+    Computed as GEMMs over the (B*G*k, C) rows of all points (channels last), not as Conv1d with
+    kernel 1 over (B*G, C, k): the same arithmetic without the layout changes and the slow
+    convolution backward. The weights keep the Conv1d layout (out, in, 1), so checkpoints and
+    initial values are those of the convolution form.
+    The concatenated layer [max, f] -> w2 is split as W_max . max + W_f . f: the max half is
+    computed once per group instead of once per point (half that layer's multiply-adds).
+    """
 
     def __init__(self, *, widths: tuple[int, int, int, int], dim: int, l2: bool) -> None:
         super().__init__()
@@ -42,11 +50,19 @@ class MiniPointNet(nn.Module):
 
     def forward(self, neighborhoods: Tensor) -> Tensor:
         b, g, k, _ = neighborhoods.shape
-        x = neighborhoods.reshape(b * g, k, 3).transpose(1, 2)  # (B*G, 3, k)
-        f = self.first(x)  # (B*G, w1, k)
-        pooled = f.amax(dim=2, keepdim=True)
-        f = self.second(torch.cat([pooled.expand(-1, -1, k), f], dim=1))  # (B*G, w3, k)
-        token = f.amax(dim=2)  # (B*G, w3)
+        conv0, bn0, _, conv1 = self.first
+        conv2, bn1, _, conv3 = self.second
+        w1 = conv1.out_channels
+        rows = neighborhoods.reshape(b * g * k, 3)  # one row per point, groups contiguous
+        h = F.relu(bn0(F.linear(rows, conv0.weight[..., 0], conv0.bias)), inplace=True)  # BN over all points
+        f = F.linear(h, conv1.weight[..., 0], conv1.bias).view(b * g, k, w1)
+        # max(dim) rather than amax: its backward routes the gradient through saved indices
+        # instead of comparing against the full input again.
+        pooled = f.max(dim=1).values  # (B*G, w1)
+        w_max, w_f = conv2.weight[:, :w1, 0], conv2.weight[:, w1:, 0]  # the concat order is [max, f]
+        h = F.linear(f, w_f) + F.linear(pooled, w_max, conv2.bias).unsqueeze(1)  # (B*G, k, w2)
+        h = F.relu(bn1(h.view(b * g * k, -1)), inplace=True)
+        token = F.linear(h, conv3.weight[..., 0], conv3.bias).view(b * g, k, -1).max(dim=1).values  # (B*G, w3)
         if self.l2:
             token = F.normalize(token, dim=-1)
         token = self.proj(token)

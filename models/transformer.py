@@ -49,10 +49,12 @@ def make_block(*, dim: int, heads: int, mlp_ratio: float, qkv_bias: bool, norm_e
 
 
 def block_with_attention(block: Block, x: Tensor, *, has_cls: bool, detach: bool) -> tuple[Tensor, Tensor]:
-    """One timm `Block` with explicit softmax(QK^T / sqrt(d)) attention, also returning per-token scores.
+    """One timm `Block` that also returns per-token scores of its softmax(QK^T / sqrt(d)) attention.
 
-    Scores (B, heads, N): with a class token, the CLS row (how much CLS attends to each token);
-    without one, the column mean (the attention each token receives, averaged over queries).
+    Scores (B, heads, N): with a class token, the CLS row (how much CLS attends to each token):
+    the block itself then runs on SDPA and the CLS row is computed beside it from q_cls and K,
+    (B, heads, 1, N) instead of the N x N matrix. Without one, the column mean (the attention each
+    token receives, averaged over queries), which needs the whole matrix: explicit attention.
     """
     attn_mod = block.attn
     h = block.norm1(x)
@@ -60,10 +62,15 @@ def block_with_attention(block: Block, x: Tensor, *, has_cls: bool, detach: bool
     qkv = attn_mod.qkv(h).reshape(b, n, 3, attn_mod.num_heads, attn_mod.head_dim).permute(2, 0, 3, 1, 4)
     q, k, v = qkv.unbind(0)  # (B, heads, N, d)
     q, k = attn_mod.q_norm(q), attn_mod.k_norm(k)
-    attn = torch.softmax((q * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)  # (B, heads, N, N)
-    src = attn.detach() if detach else attn
-    scores = src[:, :, 0, :] if has_cls else src.mean(dim=2)
-    out = attn_mod.attn_drop(attn) @ v  # (B, heads, N, d)
+    if has_cls:
+        scores = torch.softmax((q[:, :, :1] * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)[:, :, 0]
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=attn_mod.attn_drop.p if block.training else 0.0)
+    else:
+        attn = torch.softmax((q * attn_mod.scale) @ k.transpose(-2, -1), dim=-1)  # (B, heads, N, N)
+        scores = attn.mean(dim=2)
+        out = attn_mod.attn_drop(attn) @ v  # (B, heads, N, d)
+    if detach:
+        scores = scores.detach()
     out = out.transpose(1, 2).reshape(b, n, attn_mod.attn_dim)
     out = attn_mod.proj_drop(attn_mod.proj(attn_mod.norm(out)))
     x = x + block.drop_path1(block.ls1(out))

@@ -28,9 +28,10 @@ def _tower(**kw) -> ImageTower:
     return ImageTower(**{**TINY, "tokenizer": "patch", "trainable_blocks": 1, **kw})
 
 
-# The [code] proxy does not reuse the forward's attention: every block stays fused.
-@pytest.mark.parametrize(("scores", "fused_calls"), [("none", 3), ("attention", 2), ("code_proxy", 3)])
-def test_sdpa_everywhere_except_a_last_block_that_reports_attention(
+# With a class token the last block's scores are its CLS row, computed beside SDPA; the [code]
+# proxy does not reuse the forward's attention: every block stays fused either way.
+@pytest.mark.parametrize(("scores", "fused_calls"), [("none", 3), ("attention", 3), ("code_proxy", 3)])
+def test_sdpa_in_every_block_of_the_image_tower(
     monkeypatch: pytest.MonkeyPatch, scores: str, fused_calls: int
 ) -> None:
     calls = []

@@ -50,3 +50,40 @@ def test_point_tower_accepts_precomputed_groups(cls_token: bool) -> None:
         tower(neigh, centers[:, :-1])
     out = tower(neigh, centers)  # forward = forward_head(forward_features(...))
     assert out.descriptor.shape == (2, 16) and out.tokens.shape == (2, 16, 32)
+
+
+def _reference_conv_forward(net: MiniPointNet, neighborhoods: torch.Tensor) -> torch.Tensor:
+    """Frozen copy of the tokenizer's math before it became row GEMMs (Conv1d k=1 over (B*G, C, k), amax)."""
+    b, g, k, _ = neighborhoods.shape
+    x = neighborhoods.reshape(b * g, k, 3).transpose(1, 2)  # (B*G, 3, k)
+    f = net.first(x)  # (B*G, w1, k)
+    pooled = f.amax(dim=2, keepdim=True)
+    f = net.second(torch.cat([pooled.expand(-1, -1, k), f], dim=1))  # (B*G, w3, k)
+    token = f.amax(dim=2)
+    if net.l2:
+        token = torch.nn.functional.normalize(token, dim=-1)
+    token = net.proj(token)
+    if net.l2:
+        token = torch.nn.functional.normalize(token, dim=-1)
+    return token.reshape(b, g, -1)
+
+
+@pytest.mark.parametrize("l2", [False, True])
+def test_row_gemm_tokenizer_equals_the_conv_form_forward_and_backward_float64(l2: bool) -> None:
+    torch.manual_seed(0)
+    net = MiniPointNet(widths=(16, 32, 48, 64), dim=24, l2=l2).double().train()
+    ref = MiniPointNet(widths=(16, 32, 48, 64), dim=24, l2=l2).double().train()
+    ref.load_state_dict(net.state_dict())
+    neigh = torch.randn(3, 10, 12, 3, dtype=torch.float64)
+    x_new, x_ref = neigh.clone().requires_grad_(True), neigh.clone().requires_grad_(True)
+    out, expected = net(x_new), _reference_conv_forward(ref, x_ref)
+    torch.testing.assert_close(out, expected, atol=1e-6, rtol=0)
+    upstream = torch.randn_like(out)
+    (out * upstream).sum().backward()
+    (expected * upstream).sum().backward()
+    torch.testing.assert_close(x_new.grad, x_ref.grad, atol=1e-6, rtol=0)
+    for (name, p), q in zip(net.named_parameters(), ref.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, atol=1e-6, rtol=0, msg=name)
+    # Batch-norm statistics are updated the same way (train mode).
+    for (name, buf), other in zip(net.named_buffers(), ref.buffers(), strict=True):
+        torch.testing.assert_close(buf, other, atol=1e-6, rtol=0, msg=name)

@@ -1,13 +1,14 @@
-"""Shared transformer helpers: the [code] saliency proxy on hand-built tensors."""
+"""Shared transformer helpers: the [code] saliency proxy on hand-built tensors, the saliency block's numerics."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 import torch
 
-from models.transformer import code_proxy_scores, make_block
+from models.transformer import block_with_attention, code_proxy_scores, make_block
 
 
 def _identity_qk_block(dim: int, heads: int) -> torch.nn.Module:
@@ -63,3 +64,35 @@ def test_code_proxy_without_a_class_token_is_the_column_mean() -> None:
     full = torch.softmax(q @ k.transpose(-2, -1) / 2.0, dim=-1)  # (B, heads, N, N), 1/sqrt(4)
     assert torch.allclose(got, full.mean(dim=2), atol=1e-6)
     assert torch.allclose(got.sum(-1), torch.ones(3, 2), atol=1e-6)
+
+
+def _reference_block_with_attention(block: torch.nn.Module, x: torch.Tensor, *, has_cls: bool):
+    """Frozen copy of the explicit N x N form the saliency block used before the CLS row moved beside SDPA."""
+    a = block.attn
+    h = block.norm1(x)
+    b, n, _ = h.shape
+    q, k, v = a.qkv(h).reshape(b, n, 3, a.num_heads, a.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+    q, k = a.q_norm(q), a.k_norm(k)
+    attn = torch.softmax((q * a.scale) @ k.transpose(-2, -1), dim=-1)
+    scores = attn[:, :, 0, :] if has_cls else attn.mean(dim=2)
+    out = (attn @ v).transpose(1, 2).reshape(b, n, a.attn_dim)
+    x = x + block.ls1(a.proj(a.norm(out)))
+    return x + block.ls2(block.mlp(block.norm2(x))), scores
+
+
+@pytest.mark.parametrize("has_cls", [True, False])
+def test_saliency_block_equals_the_explicit_form_forward_and_backward_float64(has_cls: bool) -> None:
+    torch.manual_seed(0)
+    block = make_block(dim=12, heads=3, mlp_ratio=2.0, qkv_bias=True, norm_eps=1e-6).double()
+    x = torch.randn(2, 9, 12, dtype=torch.float64)
+    x_new, x_ref = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    out, scores = block_with_attention(block, x_new, has_cls=has_cls, detach=False)
+    ref_out, ref_scores = _reference_block_with_attention(block, x_ref, has_cls=has_cls)
+    torch.testing.assert_close(out, ref_out, atol=1e-6, rtol=0)
+    torch.testing.assert_close(scores, ref_scores, atol=1e-6, rtol=0)
+    g_out, g_scores = torch.randn_like(out), torch.randn_like(scores)  # the scores carry gradient too
+    grads = torch.autograd.grad((out * g_out).sum() + (scores * g_scores).sum(), [x_new, *block.parameters()])
+    ref_grads = torch.autograd.grad((ref_out * g_out).sum() + (ref_scores * g_scores).sum(),
+                                    [x_ref, *block.parameters()])
+    for got, expected in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
