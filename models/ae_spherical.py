@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from models.image_tower import CheckpointError
 from models.saliency import SaliencyHead, TowerOutput
-from models.spherical import SphereConv2d, sphere_sampling_grid
+from models.spherical import SphereConv2d, gather_taps, sphere_sampling_grid
 from models.transformer import TowerFeatures
 
 log = logging.getLogger(__name__)
@@ -59,17 +59,14 @@ class SphereMaxPool2d(nn.Module):
 
     def __init__(self, *, input_size: tuple[int, int], kernel_size: int = 3, stride: int = 2) -> None:
         super().__init__()
-        self.input_size = tuple(input_size)
-        self.output_size = (input_size[0] // stride, input_size[1] // stride)
-        self.kernel_size = kernel_size
-        grid = sphere_sampling_grid(height=input_size[0], width=input_size[1], kernel_size=kernel_size, stride=stride)
-        self.register_buffer("grid", grid, persistent=False)
+        h, w = input_size
+        self.output_size, self.kernel_size = (h // stride, w // stride), kernel_size
+        # SphereConv2d's tap geometry: derived, not learned, so kept out of state dicts
+        taps = sphere_sampling_grid(height=h, width=w, kernel_size=kernel_size, stride=stride)
+        self.register_buffer("grid", taps, persistent=False)
 
     def forward(self, x: Tensor) -> Tensor:
-        x = torch.cat([x[..., -1:], x, x[..., :1]], dim=-1)  # circular longitude padding
-        grid = self.grid.to(dtype=x.dtype).expand(x.shape[0], -1, -1, -1)
-        taps = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
-        return F.max_pool2d(taps, kernel_size=self.kernel_size, stride=self.kernel_size)
+        return F.max_pool2d(gather_taps(x, self.grid), kernel_size=self.kernel_size, stride=self.kernel_size)
 
 
 def _sphere_conv(c_in: int, c_out: int, size: tuple[int, int], *, kernel_size: int, stride: int) -> SphereConv2d:

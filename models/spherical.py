@@ -78,6 +78,15 @@ def sphere_sampling_grid(*, height: int, width: int, kernel_size: int = 3, strid
     return grid.unsqueeze(0).float()
 
 
+def gather_taps(x: Tensor, grid: Tensor) -> Tensor:
+    """(B, C, H, W) -> (B, C, k*H_out, k*W_out): the spherical taps of `sphere_sampling_grid`'s grid,
+    each output location's k x k taps as one block (what SphereConv2d and a spherical max-pool reduce)."""
+    x = torch.cat([x[..., -1:], x, x[..., :1]], dim=-1)  # circular longitude padding
+    grid = grid.to(dtype=x.dtype).expand(x.shape[0], -1, -1, -1)
+    # border: latitudes never leave [-pi/2, pi/2]; this only guards the half pixel at the poles.
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
 class SphereConv2d(nn.Module):
     """A k x k convolution whose taps follow the sphere, for a fixed input size."""
 
@@ -103,11 +112,7 @@ class SphereConv2d(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if tuple(x.shape[-2:]) != self.input_size:
             raise ValueError(f"SphereConv2d built for input {self.input_size}, got {tuple(x.shape[-2:])}")
-        x = torch.cat([x[..., -1:], x, x[..., :1]], dim=-1)  # circular longitude padding
-        grid = self.grid.to(dtype=x.dtype).expand(x.shape[0], -1, -1, -1)
-        # border: latitudes never leave [-pi/2, pi/2]; this only guards the half pixel at the poles.
-        taps = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
-        return self.conv(taps)  # (B, C_out, H_out, W_out)
+        return self.conv(gather_taps(x, self.grid))  # (B, C_out, H_out, W_out)
 
 
 class SphericalStem(nn.Module):
