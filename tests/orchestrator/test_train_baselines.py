@@ -10,6 +10,7 @@ import train_world
 from orchestrator import tracking
 from orchestrator.config import resolve_config
 from orchestrator.runner import execute_run
+from orchestrator.study import load_study
 
 # The tiny world's sequences are ~80 m long: radii scaled down so that every frame has tuples.
 FAMILIES = {
@@ -44,3 +45,26 @@ def test_family_trains_and_its_loss_falls(family: str, tmp_path_factory: pytest.
     assert len(loss) == 3 and loss[-1][1] < loss[0][1]
     assert {"test/recall@1", "val/recall@1"} <= set(out.metrics)
     assert tracking.get_run(out.run_id).params["model.family"] == cfg.model.family
+
+
+def test_paper_baselines_study_has_every_family_with_its_loss_and_table_2() -> None:
+    study = load_study(Path(__file__).resolve().parents[2] / "studies" / "paper-baselines.yaml")
+    first = {row: study.runs_of(row)[0].config for row in study.rows}
+    kinds = {row: (c.model.family, c.loss.kind) for row, c in first.items()}
+    assert kinds == {
+        "AE-Spherical": ("ae_spherical", "triplet"),
+        "SCNN-Contrast": ("ae_spherical", "infonce"),
+        "LIP-Loc": ("lip_loc", "clip_soft"),
+        "SaliencyI2PLoc-quarter": ("saliencyi2ploc", "infonce"),
+        "SaliencyI2PLoc": ("saliencyi2ploc", "infonce"),
+    }
+    assert first["SaliencyI2PLoc-quarter"].data.train_frames == "queries"
+    assert first["SaliencyI2PLoc"].data.train_frames == "all"
+    assert first["LIP-Loc"].loss.temperature == 1.0
+    assert first["AE-Spherical"].loss.triplet_negatives == 5  # as published
+    ref = study.spec.reference.values
+    assert set(ref) == set(study.rows)
+    assert ref["AE-Spherical"] == {"recall@1": 41.57, "recall@5": 60.54, "recall@20": 79.52, "max_f1": 0.59}
+    assert ref["SaliencyI2PLoc"]["recall@1"] == 78.92
+    # one wall-clock budget for every row (the triplet row sees 7 frames per query)
+    assert {c.train.max_minutes for c in first.values()} == {first["SaliencyI2PLoc"].train.max_minutes}
