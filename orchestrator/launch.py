@@ -6,7 +6,9 @@ study modules below it are pure, the CLI above it only parses and renders.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import platform
 import tempfile
 import time
@@ -82,6 +84,39 @@ def finished_hashes(study: Study) -> set[str]:
             if r.status == "FINISHED"}
 
 
+def close_ghost_launches(study: Study, *, grace_s: float = w.GRACE_S) -> list[str]:
+    """Launch parents left RUNNING by a launcher that is gone (kill -9, a lost machine) end KILLED.
+
+    A launch records its host and pid and refreshes a heartbeat tag while it runs: on this host a
+    dead pid decides at once, elsewhere a heartbeat older than the grace period. Returns the run ids closed.
+    """
+    host, now, closed = platform.node(), time.time(), []
+    for r in tracking.find_runs(experiment=study.name, tags={T.KIND: T.LAUNCH_KIND}):
+        if r.status != "RUNNING" or T.LAUNCH_PID not in r.tags:
+            continue
+        if r.tags.get(T.HOST) == host:
+            gone = not w.pid_alive(int(r.tags[T.LAUNCH_PID]))
+        else:
+            gone = now - float(r.tags.get(T.HEARTBEAT, r.start_s or 0.0)) > grace_s
+        if gone:
+            tracking.close_ghost(r.run_id, reason=f"launch process {r.tags.get(T.HOST, '?')}:{r.tags[T.LAUNCH_PID]} "
+                                                  "is gone; closed when the study was opened again")
+            log.warning("launch %s of %s was left RUNNING by a process that is gone: marked KILLED",
+                        r.run_id, study.name)
+            closed.append(r.run_id)
+    return closed
+
+
+def active_seconds(r: tracking.RunSummary) -> float | None:
+    """A finished run's working time: the active-time metric (summed over its attempts, no downtime
+    between a kill and the resume), else its wall time from start to end."""
+    if r.status != "FINISHED":
+        return None
+    if T.RUN_ACTIVE in r.metrics:
+        return float(r.metrics[T.RUN_ACTIVE])
+    return r.end_s - r.start_s if r.end_s and r.start_s else None
+
+
 def run_records(study: Study) -> list[RunRecord]:
     """The tracking store's child runs of the study (oldest first) as RunRecords."""
     out = []
@@ -89,7 +124,7 @@ def run_records(study: Study) -> list[RunRecord]:
         h = r.tags.get(T.CONFIG_HASH)
         if not h or r.tags.get(T.KIND) == T.LAUNCH_KIND:
             continue
-        duration = r.end_s - r.start_s if r.status == "FINISHED" and r.end_s and r.start_s else None
+        duration = active_seconds(r)
         out.append(RunRecord(run_id=r.run_id, config_hash=h, status=r.status, duration_s=duration,
                              metrics=r.metrics, tags=r.tags))
     return out
@@ -97,7 +132,9 @@ def run_records(study: Study) -> list[RunRecord]:
 
 def plan_study(study: Study, *, storage: str | None = None, queue_dir: Path | None = None) -> list[PlanEntry]:
     """The plan, with MLflow's view corrected by the queue's: a RUNNING MLflow run whose worker is
-    gone (kill -9) is pending (it resumes from its checkpoint on the next `study run`)."""
+    gone (kill -9) is pending (it resumes from its checkpoint on the next `study run`). Ghost
+    launches (their launcher was killed) are closed on the way."""
+    close_ghost_launches(study)
     plan = make_plan(study, records=run_records(study))
     live = _live_hashes(study, storage=storage, queue_dir=queue_dir)
     if live is None:
@@ -140,6 +177,7 @@ def run_study(
     slots = w.parse_devices(devices, workers=workers)
     qs = open_storage(storage, study=study.name, queue_dir=queue_dir, **({"grace_s": grace_s} if grace_s else {}))
     queue = q.Queue(qs, study=study.name)
+    close_ghost_launches(study, grace_s=qs.grace_s)
     done_before = finished_hashes(study)
     runs = study.unique_runs()
     todo = [r for r in runs if r.config_hash not in done_before]
@@ -149,7 +187,8 @@ def run_study(
 
     parent = tracking.start_run(experiment=study.name, run_name=f"{launch} {time.strftime('%Y-%m-%d %H:%M:%S')}",
                                 tags={T.KIND: T.LAUNCH_KIND, T.STUDY: study.name, T.HOST: platform.node(),
-                                      T.STORAGE: qs.kind, T.WORKERS: str(len(slots))},
+                                      T.STORAGE: qs.kind, T.WORKERS: str(len(slots)),
+                                      T.LAUNCH_PID: str(os.getpid()), T.HEARTBEAT: f"{t0:.0f}"},
                                 description=tracking.study_description(study.spec.description, path=study.path))
     parent.log_artifact(study.path)
     parent.log_params({"study.runs": len(runs), "study.todo": len(todo), "study.workers": len(slots),
@@ -167,7 +206,7 @@ def run_study(
                     workers={s.index: WorkerView(device=s.device) for s in specs})
     events = w.event_queue()
     procs = q.start_workers(specs, events=events)
-    progress = {"runs_s": 0.0, "executed": 0, "last_count": 0.0}
+    progress = {"runs_s": 0.0, "executed": 0, "last_count": 0.0, "last_beat": time.time()}
 
     def tick(alive: list[bool]) -> None:
         while True:
@@ -185,6 +224,10 @@ def run_study(
         if time.time() - progress["last_count"] > 1.0 or not any(alive):
             snap.__dict__.update(queue.counts(finished_hashes=done_before))
             progress["last_count"] = time.time()
+        if time.time() - progress["last_beat"] > w.HEARTBEAT_S:  # this launch is alive (for other hosts)
+            with contextlib.suppress(Exception):
+                parent.set_tags({T.HEARTBEAT: f"{time.time():.0f}"})
+            progress["last_beat"] = time.time()
         if on_update is not None:
             on_update(snap)
 

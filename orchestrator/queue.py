@@ -40,6 +40,7 @@ from orchestrator.config import RunConfig, config_hash
 from orchestrator.errors import UserError
 from orchestrator.storage import CORE_ATTRS, QueueStorage, open_storage
 from orchestrator.study import PlannedRun
+from orchestrator.util import atomic_write
 from orchestrator.workers import A_BEAT, A_HOST, A_OUTCOME, A_PID, A_WORKER, RELEASED
 
 log = logging.getLogger(__name__)
@@ -277,11 +278,14 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
                          config_hash=job.config_hash, epoch=epoch, epochs=epochs))
 
     t0 = time.monotonic()
+    run_dir = Path(spec.checkpoints) / spec.study / job.config_hash
+    clock = ActiveClock(run_dir / ACTIVE_FILE)
     try:
-        with w.heartbeat(queue.storage, job.trial_id, every=spec.heartbeat_s, native=queue.native):
+        with w.heartbeat(queue.storage, job.trial_id, every=spec.heartbeat_s, native=queue.native,
+                         on_beat=clock.save):
             outcome = run_fn(
                 job.config,
-                run_dir=Path(spec.checkpoints) / spec.study / job.config_hash,
+                run_dir=run_dir,
                 experiment=spec.experiment,
                 run_name=f"{job.row} seed={job.seed}",
                 tags={T.ROW: job.row, T.SEED: str(job.seed), T.CONFIG_HASH: job.config_hash, T.STUDY: spec.study},
@@ -290,18 +294,22 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
                 quiet=True,
             )
     except KeyboardInterrupt:
+        clock.save()
         queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=INTERRUPTED,
                            duration_s=time.monotonic() - t0)
         emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                          status=INTERRUPTED))
         raise
     except Exception as err:  # a bug in the run function: record it, the study goes on
+        clock.save()
         log.exception("run %s (%s seed %d) raised", job.config_hash, job.row, job.seed)
         queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=FAILED, error=f"{type(err).__name__}: {err}",
                            duration_s=time.monotonic() - t0)
         emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                          status=FAILED, error=str(err)))
         return False
+    _record_active_time(outcome.run_id, clock=clock)
+    _close_orphans(experiment=spec.experiment, config_hash=job.config_hash, keep=outcome.run_id)
     ok = outcome.status == "FINISHED"
     # In a study nothing stops a run on purpose, so KILLED means interrupted: run it again later.
     status = INTERRUPTED if outcome.status == "KILLED" else outcome.status
@@ -317,6 +325,60 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
     emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                      status=outcome.status, duration_s=outcome.duration_s, error=outcome.error or ""))
     return ok
+
+
+ACTIVE_FILE = "active_s"  # in the run's folder: working seconds of its earlier attempts
+
+
+class ActiveClock:
+    """A run's working time over all its attempts: what earlier attempts saved in `path`, plus this
+    attempt's time so far. Saved at every heartbeat, so a kill -9 loses at most one beat."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.t0 = time.monotonic()
+        try:
+            self.before = float(path.read_text())
+        except (OSError, ValueError):
+            self.before = 0.0
+
+    @property
+    def seconds(self) -> float:
+        return self.before + time.monotonic() - self.t0
+
+    def save(self) -> None:
+        try:
+            atomic_write(self.path, f"{self.seconds:.3f}")
+        except OSError:  # best effort: the run matters more than its clock
+            log.debug("could not save the active time to %s", self.path, exc_info=True)
+
+
+def _record_active_time(run_id: str, *, clock: ActiveClock) -> None:
+    """The run's working time as a metric (reports and ETAs read it instead of end - start)."""
+    from orchestrator import tracking
+
+    clock.save()
+    try:
+        tracker = tracking.Tracker(run_id=run_id)
+        tracker.log_metrics({T.RUN_ACTIVE: clock.seconds}, step=0)
+        tracker.flush()
+    except Exception:  # the tracking store hiccups: the run's result stands without it
+        log.warning("could not log %s for run %s", T.RUN_ACTIVE, run_id, exc_info=True)
+
+
+def _close_orphans(*, experiment: str, config_hash: str, keep: str) -> None:
+    """Runs of this config hash left RUNNING by a worker killed before its first checkpoint (the
+    retry could not reopen them, so it made a new run): deleted (MLflow's soft delete, restorable),
+    so that exactly one run per config hash stays visible. The queue runs a hash on one worker at
+    a time, so any other RUNNING run of it is a dead attempt."""
+    from orchestrator import tracking
+
+    try:
+        for r in tracking.find_runs(experiment=experiment, tags={T.CONFIG_HASH: config_hash}):
+            if r.run_id != keep and r.status == "RUNNING" and T.ROW in r.tags:
+                tracking.close_orphan(r.run_id, reason=f"worker died before its first checkpoint; rerun as {keep}")
+    except Exception:
+        log.warning("could not close the dead attempts of run %s", config_hash, exc_info=True)
 
 
 def _emitter(events: Any, index: int) -> Callable[[WorkerEvent], None]:

@@ -34,6 +34,8 @@ HOST = "i2ploc.host"
 DEVICE = "i2ploc.device"
 STORAGE = "i2ploc.storage"  # the queue storage kind of a launch: journal / rdb
 WORKERS = "i2ploc.workers"
+LAUNCH_PID = "i2ploc.launch_pid"  # a study launch's process: a launch whose process is gone is a ghost
+HEARTBEAT = "i2ploc.heartbeat"  # epoch seconds, refreshed by a live launch (judged from other hosts)
 # Numerics provenance: seeds of one report row that differ in these are marked (results differ).
 TORCH_THREADS = "i2ploc.torch_threads"
 TORCH_INTEROP_THREADS = "i2ploc.torch_interop_threads"
@@ -64,6 +66,7 @@ BEST_PREFIX = "best."  # tune parent: best.<param>, best.trial, best.value, best
 VAL_RECALL_1 = "val/recall@1"
 TEST_RECALL_1 = "test/recall@1"
 RUN_DURATION = "run/duration_s"
+RUN_ACTIVE = "run/active_s"  # a study run's working time summed over its attempts (no downtime between them)
 STUDY_WALL = "study/wall_s"
 STUDY_RUNS_TIME = "study/runs_s"
 STUDY_EXECUTED = "study/executed"

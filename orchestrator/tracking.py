@@ -242,6 +242,22 @@ def reopen_run(*, run_id: str, uri: str | None = None, system_metrics: bool | No
     return Tracker(run_id=run_id, uri=uri, system_metrics=system_metrics_enabled(system_metrics), resumed=True)
 
 
+def close_ghost(run_id: str, *, reason: str, uri: str | None = None) -> None:
+    """End a run whose process is gone (left RUNNING by kill -9): KILLED, with the reason as its error."""
+    c = client(uri)
+    c.set_tag(run_id, ERROR_TAG, _clip(reason, _MAX_TAG_VALUE))
+    c.set_terminated(run_id, status="KILLED")
+
+
+def close_orphan(run_id: str, *, reason: str, uri: str | None = None) -> None:
+    """A dead attempt that another run of the same config replaced: FAILED with the reason, then
+    deleted (MLflow's soft delete: hidden from searches and the UI, restorable with `mlflow runs restore`)."""
+    c = client(uri)
+    c.set_tag(run_id, ERROR_TAG, _clip(reason, _MAX_TAG_VALUE))
+    c.set_terminated(run_id, status="FAILED")
+    c.delete_run(run_id)
+
+
 @dataclass(frozen=True)
 class RunInfo:
     run_id: str
@@ -436,8 +452,11 @@ def entry_point(argv: list[str] | None = None) -> str:
     program = Path(argv[0]).name
     if program in ("main.py", "__main__.py"):  # `python -m orchestrator.cli.main`
         program = "i2ploc"
+    args = list(argv[1:])
+    while args and args[0].startswith("-"):  # global flags (`--system-metrics`, `-v`) take no value
+        args.pop(0)
     words = []
-    for arg in argv[1:3]:
+    for arg in args[:2]:
         if not re.fullmatch(r"[a-z][a-z0-9-]*", arg):  # an option, a path or a value ends the command
             break
         words.append(arg)

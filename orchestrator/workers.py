@@ -100,14 +100,17 @@ def beat(storage: Any, trial_id: int, *, native: bool) -> None:
 
 
 @contextlib.contextmanager
-def heartbeat(storage: Any, trial_id: int, *, every: float, native: bool) -> Iterator[None]:
-    """Keep the lease of `trial_id` alive from a thread while the block runs."""
+def heartbeat(storage: Any, trial_id: int, *, every: float, native: bool,
+              on_beat: Callable[[], None] | None = None) -> Iterator[None]:
+    """Keep the lease of `trial_id` alive from a thread while the block runs (`on_beat` at every beat)."""
     stop = threading.Event()
 
     def loop() -> None:
         while not stop.wait(every):
             try:
                 beat(storage, trial_id, native=native)
+                if on_beat is not None:
+                    on_beat()
             except UpdateFinishedTrialError:
                 return  # released as stale by someone else: nothing left to keep alive
             except Exception:  # a storage hiccup must not kill the run; the next beat retries

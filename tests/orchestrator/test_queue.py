@@ -17,6 +17,7 @@ import pytest
 from optuna.trial import TrialState
 
 from orchestrator import queue as q
+from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator import workers as w
 from orchestrator.errors import UserError
@@ -225,8 +226,56 @@ def _kill_and_resume(ws: Path, storage: str | None, name: str) -> None:
     assert len(resumed) == 2 and resumed[0] == 0 and resumed[1] >= 2
     runs_of_victim = [r for r in tracking.find_runs(experiment=name) if r.tags.get("i2ploc.config_hash") == victim[0]]
     assert len(runs_of_victim) == 1
+    # its duration counts working time only: the attempts' sum, not the downtime between kill and resume
+    (victim_run,) = runs_of_victim
+    active = victim_run.metrics[T.RUN_ACTIVE]
+    assert 0 < active < victim_run.end_s - victim_run.start_s
+    assert all(T.RUN_ACTIVE in r.metrics for r in tracking.find_runs(experiment=name) if T.ROW in r.tags)
     # and a third launch has nothing to do
     assert run_study(study, workers=2, devices="cpu", storage=storage, run_fn=RUN_FN).executed == 0
+
+
+def test_ghost_launches_are_closed_when_the_study_is_opened(ws: Path) -> None:
+    """A launch parent left RUNNING by a launcher that is gone ends KILLED at the next plan or run;
+    a live one (this process; a fresh heartbeat on another host) stays RUNNING."""
+    import platform
+
+    from orchestrator.launch import plan_study
+
+    _write_study(ws, epochs=1)
+    study = load_study("qt")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    here, old, now = platform.node(), time.time() - 3600, time.time()
+
+    def launch(host: str, pid: int, beat: float) -> str:
+        return tracking.start_run(experiment="qt", run_name="run", tags={
+            T.KIND: T.LAUNCH_KIND, T.HOST: host, T.LAUNCH_PID: str(pid), T.HEARTBEAT: f"{beat:.0f}"}).run_id
+
+    ghost_here, live_here = launch(here, dead.pid, now), launch(here, os.getpid(), old)
+    ghost_far, live_far = launch("elsewhere", 1, old), launch("elsewhere", 1, now)
+    plan_study(study)
+    status = {r.run_id: r for r in tracking.find_runs(experiment="qt")}
+    assert status[ghost_here].status == "KILLED" and status[ghost_far].status == "KILLED"
+    assert "is gone" in status[ghost_here].tags[tracking.ERROR_TAG]
+    assert status[live_here].status == "RUNNING" and status[live_far].status == "RUNNING"
+
+
+def test_a_child_killed_before_its_first_checkpoint_leaves_no_second_run(ws: Path) -> None:
+    """A worker that dies between creating the MLflow run and writing a checkpoint leaves a RUNNING
+    run the retry cannot reopen; once the retry finishes, exactly one run per config hash is visible."""
+    _write_study(ws, epochs=1)
+    study = load_study("qt")
+    run = study.unique_runs()[0]
+    orphan = tracking.start_run(experiment="qt", run_name="a seed=0", tags={
+        T.CONFIG_HASH: run.config_hash, T.ROW: run.row, T.SEED: str(run.seed), T.STUDY: "qt"}).run_id
+    result = run_study(study, workers=1, devices="cpu", run_fn=RUN_FN, log_report=False)
+    assert result.complete
+    children = [r for r in tracking.find_runs(experiment="qt") if T.ROW in r.tags]
+    assert Counter(r.tags[T.CONFIG_HASH] for r in children) == Counter(r.config_hash for r in study.unique_runs())
+    assert all(r.status == "FINISHED" for r in children) and orphan not in {r.run_id for r in children}
+    gone = tracking.client().get_run(orphan)  # soft-deleted: kept in the store, out of every search
+    assert gone.info.lifecycle_stage == "deleted" and gone.info.status == "FAILED"
 
 
 def _wait_for_progress(ws: Path, *, study: str, epochs: int, timeout: float) -> tuple[str, int]:
