@@ -7,7 +7,9 @@
 - `clip_soft_loss` (LIP-Loc): symmetric cross-entropy of logits L C^T / T against the soft
   targets softmax((C C^T + L L^T) / 2 * T), with C the camera and L the LiDAR embeddings.
 
-Both take the descriptors as the model gives them (not re-normalised).
+Both take the descriptors as the model gives them (not re-normalised, as published). For
+AE-Spherical that is the NetVLAD output, which the project's NetVLAD L2-normalises; the released
+baseline's scale may differ, so the margin sqrt(0.1) acts here on unit-length descriptors.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from torch.utils.data import Dataset
 
+from orchestrator.errors import ConfigError
+
 POSITIVE_RADIUS = 20.0
 NEGATIVE_RADIUS = 40.0
 NEGATIVES = 5
@@ -81,8 +83,9 @@ class TripletTuples(Dataset):
         self.tuple_size = 2 + negatives
         self.set_epoch(0)
         if len(self.triplets.queries) == 0:
-            raise ValueError(f"no train frame has a positive within {positive_radius} m and {negatives} negatives "
-                             f"beyond {negative_radius} m: the triplet loss cannot train on this split")
+            raise ConfigError(f"no train frame has a positive within {positive_radius} m and {negatives} negatives "
+                              f"beyond {negative_radius} m: the triplet loss cannot train on this split (see "
+                              "loss.triplet_positive_radius, loss.triplet_negative_radius, loss.triplet_negatives)")
 
     def set_epoch(self, epoch: int) -> None:
         self.triplets = sample_triplets(self.pairs.positions, seed=self.seed, epoch=epoch, **self.kwargs)

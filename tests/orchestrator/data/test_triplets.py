@@ -6,6 +6,7 @@ import torch
 from torch.utils.data import Dataset
 
 from orchestrator.data.triplets import TripletTuples, eligible_queries, sample_triplets
+from orchestrator.errors import ConfigError
 
 
 def _track(n: int = 60, step: float = 3.0) -> np.ndarray:
@@ -81,5 +82,5 @@ def test_tuples_stack_query_positive_negatives_and_redraw_on_set_epoch() -> None
 
 
 def test_no_query_at_all_is_a_clear_error() -> None:
-    with pytest.raises(ValueError, match="no train frame"):
+    with pytest.raises(ConfigError, match="no train frame"):
         TripletTuples(pairs=_Pairs(np.zeros((4, 2))), seed=0)
