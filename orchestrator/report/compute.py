@@ -304,7 +304,9 @@ def _cell(runs: Sequence[RunResult], metric: MetricName, *, n_boot: int, seed: i
     if samples is not None:
         iv = stats.seed_query_interval(samples=samples, statistic=_statistic(metric, runs), n_boot=n_boot,
                                        seed=seed)
-        ci = (iv.low, iv.high)
+        # R@N and max F1 lie in [0, 1]: the part of an interval outside it (2 seeds that disagree on a small
+        # split give a wide pivot) holds no possible value, and clipping it loses no coverage
+        ci = (max(iv.low, 0.0), min(iv.high, 1.0))
     return Cell(n=summary.n, mean=summary.mean, std=summary.std, ci=ci, delta=None)
 
 
@@ -350,11 +352,17 @@ def _marks(runs: Sequence[RunResult], *, compared_with_paper: bool) -> tuple[str
         marks.append(MARK_UNTRAINED)
     if compared_with_paper and any(r.tags.get(tags.PRETRAINED) == "none" for r in runs):
         marks.append(MARK_NO_PRETRAINED)
-    if any(len({r.tags.get(t) for r in runs if r.tags.get(t)}) > 1 for t in NUMERICS_TAGS):
+    if any(len({_numerics(r, t) for r in runs if r.tags.get(t)}) > 1 for t in NUMERICS_TAGS):
         marks.append(MARK_MIXED_NUMERICS)
     if len({r.f1_computed_as for r in runs}) > 1:
         marks.append(MARK_MIXED_F1)
     return tuple(marks)
+
+
+def _numerics(r: RunResult, tag: str) -> object:
+    value = r.tags[tag]
+    # the BLAS/OpenMP pools: the same settings whether a pool is listed once or, loaded again, twice
+    return frozenset(value.split(";")) if tag == tags.BLAS_THREADS else value
 
 
 def _notes(report: Report, *, results: Sequence[RunResult], compared: int) -> list[str]:

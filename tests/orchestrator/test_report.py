@@ -88,6 +88,7 @@ def test_interval_is_the_seed_query_interval_on_the_shared_queries(study: Study,
     keep = np.arange(Q) >= 5  # the queries with a positive
     iv = stats.seed_query_interval(samples=_samples(_results(study), "Attn+Euc", keep=keep))
     assert _row(table, "Attn+Euc").cells["test/recall@1"].ci == pytest.approx((iv.low, iv.high))
+    assert 0 < iv.low < iv.high < 1  # (clipped to [0, 1] where the pivot reaches beyond)
 
 
 def test_recall_at_5_counts_ranks_up_to_5(study: Study, table: rp.Report) -> None:
@@ -209,6 +210,9 @@ def test_rows_whose_seeds_ran_under_different_threads_are_marked(study: Study) -
     t = rp.compute_report(study, results=mixed, n_boot=50)
     assert "N" in _row(t, "Attn").marks and "N" not in _row(t, "none").marks
     assert any(n.startswith("N = ") for n in t.notes)
+    pools = ["blas:openblas=1;openmp:openmp=2", "blas:openblas=1;openmp:openmp=2;openmp:openmp=2"]
+    loaded_twice = [rp.RunResult(**{**r.__dict__, "tags": {tags.BLAS_THREADS: pools[r.seed % 2]}}) for r in results]
+    assert not any("N" in row.marks for row in rp.compute_report(study, results=loaded_twice, n_boot=50).rows)
 
 
 def test_sequence_reports_split_the_queries_by_test_sequence(study: Study) -> None:
@@ -295,3 +299,16 @@ def test_missing_per_query_outcomes_fall_back_to_logged_metrics(study: Study) ->
     assert cell.mean == pytest.approx(0.6) and math.isnan(cell.ci[0])
     assert _row(t, "Attn").p_value is None  # no per-query outcomes, no paired test
     assert any("no paired test" in n for n in t.notes)
+
+
+def test_intervals_stay_inside_the_metrics_range(study: Study) -> None:
+    """Two seeds that disagree on a small split: the pivot reaches beyond [0, 1], the cell does not."""
+    runs = [r for r in study.runs if r.row == "none"][:2]
+    results = [rp.RunResult(row=r.row, seed=r.seed, config_hash=r.config_hash, run_id=f"x{i}", metrics={},
+                            duration_s=None, queries=rp.QueryOutcomes(query=np.arange(10), rank=np.full(10, 1 + 5 * i),
+                                                                      top1_similarity=np.linspace(0, 1, 10)))
+               for i, r in enumerate(runs)]
+    raw = stats.seed_query_interval(samples=np.stack([np.ones(10), np.zeros(10)]))
+    assert raw.low < 0 and raw.high > 1
+    cell = _row(rp.compute_report(study, results=results, metrics=("test/recall@1",)), "none").cells["test/recall@1"]
+    assert cell.ci == (0.0, 1.0) and cell.mean == pytest.approx(0.5)
