@@ -69,7 +69,8 @@ def test_runs_carry_user_source_commit_and_name(tmp_path: Path) -> None:
     (["/x/.venv/bin/i2ploc", "study", "run", "demo.yaml", "-w", "2"], "i2ploc study run"),
     (["/x/.venv/bin/i2ploc", "train", "-p", "tiny"], "i2ploc train"),
     (["/x/orchestrator/cli/main.py", "tune", "studies/demo.yaml"], "i2ploc tune"),
-    (["/x/.venv/bin/i2ploc", "--verbose", "train"], "i2ploc"),
+    (["/x/.venv/bin/i2ploc", "--system-metrics", "-v", "train", "--set", "x=1"], "i2ploc train"),
+    (["/x/.venv/bin/i2ploc"], "i2ploc"),
     ([""], "<console>"),
 ])
 def test_entry_point_is_the_command_not_its_arguments(argv: list[str], expected: str) -> None:
@@ -197,3 +198,24 @@ def test_ui_links_open_the_model_training_view() -> None:
     url = tracking.compare_page("http://h:1", "3", ["a", "b"])
     assert url.startswith("http://h:1/#/compare-runs?runs=%5B%22a%22%2C%20%22b%22%5D&experiments=%5B%223%22%5D")
     assert url.endswith("&workflowType=machine_learning")
+
+
+@pytest.mark.slow  # a training run through the installed entry point (imports, one epoch)
+def test_cli_system_metrics_flag_reaches_the_run(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+    import os
+    import sys
+
+    world = train_world.tiny_world(tmp_path_factory)
+    uri = _uri(tmp_path / "mlruns")
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL": "1",
+           "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", None)
+    exe = str(Path(sys.executable).parent / "i2ploc")
+    done = subprocess.run([exe, "--system-metrics", "train", "-p", "tiny", "-d", str(world), "-e", "sm", "-q",
+                           "--run-dir", str(tmp_path / "run"), "--set", "train.epochs=1", "--set", "train.batch_size=8",
+                           "--set", "data.num_points=1024"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    [run] = tracking.find_runs(experiment="sm", uri=uri)
+    assert "system/cpu_utilization_percentage" in run.metrics, sorted(run.metrics)
+    assert run.tags["mlflow.source.name"] == "i2ploc train"
