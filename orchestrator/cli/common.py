@@ -7,6 +7,7 @@ output, `-w/--workers` processes. Nothing heavy is imported here: `i2ploc --help
 
 from __future__ import annotations
 
+import os
 import shlex
 from collections.abc import Sequence
 from enum import StrEnum
@@ -77,9 +78,14 @@ def global_options(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging, tracebacks included.")] = False,
     show_version: Annotated[bool, typer.Option("--version", callback=_show_version, is_eager=True,
                                                help="Print the version and exit.")] = False,
+    system_metrics: Annotated[bool, typer.Option(
+        "--system-metrics", help="Log CPU, RAM, disk and GPU use to every MLflow run (MLflow's monitor, system/*).",
+    )] = False,
 ) -> None:
     """Run, track, tune and report ablation studies of SaliencyI2PLoc (image -> LiDAR localization)."""
     setup_logging(verbose=verbose)
+    if system_metrics:  # MLflow's own switch (tracking.system_metrics_enabled): spawned workers inherit it
+        os.environ["MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING"] = "true"
     show_help_without_command(ctx)
 
 
