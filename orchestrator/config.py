@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import re
 from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
@@ -179,6 +180,11 @@ def parse_set_options(items: Iterable[str]) -> dict[str, Any]:
             raise ConfigError(f"--set {item!r}: value is not valid YAML ({err.problem})") from None
         out[key.strip()] = value
     return out
+
+
+# What a config hash looks like; every name read back from a shared storage that becomes a path
+# (a queued run's hash, a tuning trial's key) must match it before it is used.
+HASH_PATTERN = re.compile(r"[0-9a-f]{12}")
 
 
 def config_hash(cfg: RunConfig) -> str:

@@ -36,7 +36,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from orchestrator import tags as T
 from orchestrator import workers as w
-from orchestrator.config import RunConfig, config_hash
+from orchestrator.config import HASH_PATTERN, RunConfig, config_hash
 from orchestrator.errors import UserError
 from orchestrator.storage import CORE_ATTRS, QueueStorage, open_storage
 from orchestrator.study import PlannedRun
@@ -163,6 +163,10 @@ class Queue:
                 continue
             w.lease(self.storage, t._trial_id, worker=worker, host=self.host, native=self.native)
             attrs = t.user_attrs
+            if not HASH_PATTERN.fullmatch(str(attrs.get(A_HASH, ""))):  # it names the run's folder
+                self.finish_trial(t._trial_id, state=TrialState.FAIL, outcome=FAILED,
+                                  error=f"queued config hash is not 12 hex digits, got {attrs.get(A_HASH)!r}")
+                continue
             try:
                 cfg = RunConfig.model_validate(json.loads(attrs[A_CONFIG]))
             except Exception as err:  # a trial written by an incompatible version of the config schema

@@ -8,7 +8,6 @@ import contextlib
 import logging
 import math
 import platform
-import re
 import time
 import uuid
 import warnings
@@ -23,6 +22,7 @@ from optuna.trial import FrozenTrial, Trial, TrialState
 
 from orchestrator import tags as T
 from orchestrator import workers as w
+from orchestrator.config import HASH_PATTERN
 from orchestrator.errors import ConfigError, StopRun
 from orchestrator.storage import QueueStorage, open_storage
 from orchestrator.tune.space import (
@@ -51,7 +51,7 @@ DUPLICATE, SURPLUS = "duplicate", "surplus"
 MLFLOW_STATUS = {COMPLETE: "FINISHED", PRUNED: "KILLED", FAIL: "FAILED"}
 TUNE_CHECKPOINTS = w.CHECKPOINTS  # <checkpoints>/<study>/tune/<row>/<trial key>/seed<k>
 # A trial key names a checkpoint folder: the same shape as a config hash, checked when read back.
-TRIAL_KEY_PATTERN = re.compile(r"^[0-9a-f]{12}$")
+TRIAL_KEY_PATTERN = HASH_PATTERN
 __all__ = ["A_OUTCOME", "A_PID", "A_WORKER", "RELEASED", "TuneWorkerSpec", "run_trial", "work", "worker_main"]
 
 

@@ -51,7 +51,7 @@ def write_study(tmp_path: Path, *, name: str = "tt", epochs: int = 6, n_trials: 
 
 
 def optuna_trials(study_name: str, *, row: str = "full", storage: str | None = None) -> list[optuna.trial.FrozenTrial]:
-    qs = open_storage(storage, study=study_name)
+    qs = open_storage(storage, study=study_name, purpose="tune")
     return optuna.load_study(study_name=tn.tune_study_name(study_name, row), storage=qs.storage).get_trials()
 
 
