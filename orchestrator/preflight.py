@@ -64,6 +64,27 @@ def check_train_batches(cfg: RunConfig, *, dataset: PreparedDataset) -> None:
     if cfg.train.epochs > 0 and pairs < cfg.train.batch_size:
         raise ConfigError(f"train.batch_size={cfg.train.batch_size} is larger than the train split of "
                           f"{dataset.root} ({pairs} pairs in {', '.join(splits['train'])}): no batch to train on")
+    if cfg.train.epochs > 0 and cfg.loss.kind == "triplet":
+        check_triplets(cfg, dataset=dataset, sequences=splits["train"])
+
+
+def check_triplets(cfg: RunConfig, *, dataset: PreparedDataset, sequences: Iterable[str]) -> None:
+    """loss.kind=triplet: enough train frames have a positive and the negatives within the loss's radii."""
+    import numpy as np
+
+    from orchestrator.data.triplets import eligible_queries
+
+    lc = cfg.loss
+    frames = [r for name in sequences for r in dataset.sequences[name].frames
+              if cfg.data.train_frames == "all" or r.role == "query"]
+    positions = np.array([[r.east, r.north] for r in frames], dtype=np.float64).reshape(-1, 2)
+    queries, _ = eligible_queries(positions, positive_radius=lc.triplet_positive_radius,
+                                  negative_radius=lc.triplet_negative_radius, negatives=lc.triplet_negatives)
+    if len(queries) < cfg.train.batch_size:
+        raise ConfigError(f"loss.kind=triplet: {len(queries)} of {len(frames)} train frames have a positive within "
+                          f"loss.triplet_positive_radius={lc.triplet_positive_radius} m and loss.triplet_negatives="
+                          f"{lc.triplet_negatives} beyond loss.triplet_negative_radius={lc.triplet_negative_radius} m, "
+                          f"fewer than train.batch_size={cfg.train.batch_size}")
 
 
 def check_pretrained(cfg: RunConfig) -> None:
@@ -95,7 +116,8 @@ def check_runs(cfgs: Iterable[RunConfig], *, outputs: Iterable[Path] = ()) -> No
         if cfg.data.path not in datasets:
             datasets[cfg.data.path] = check_data(cfg.data.path)
         key = (cfg.data.path, cfg.data.train_sequences, cfg.data.val_sequences, cfg.data.test_sequences,
-               cfg.train.batch_size, cfg.train.epochs > 0)
+               cfg.train.batch_size, cfg.train.epochs > 0, cfg.data.train_frames, cfg.loss.kind,
+               cfg.loss.triplet_positive_radius, cfg.loss.triplet_negative_radius, cfg.loss.triplet_negatives)
         if key not in seen_batches:
             seen_batches.add(key)
             check_train_batches(cfg, dataset=datasets[cfg.data.path])

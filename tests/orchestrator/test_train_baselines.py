@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import train_world
+from cli_helpers import assert_one_error_line, make_prepared, run_i2ploc
 
 from orchestrator import tracking
 from orchestrator.config import resolve_config
@@ -68,3 +69,12 @@ def test_paper_baselines_study_has_every_family_with_its_loss_and_table_2() -> N
     assert ref["SaliencyI2PLoc"]["recall@1"] == 78.92
     # one wall-clock budget for every row (the triplet row sees 7 frames per query)
     assert {c.train.max_minutes for c in first.values()} == {first["SaliencyI2PLoc"].train.max_minutes}
+
+
+def test_triplet_loss_on_a_split_without_tuples_is_one_error_line_and_writes_nothing(tmp_path: Path) -> None:
+    # make_prepared's frames all lie within a few metres: no negative beyond 40 m for any of them
+    data = make_prepared(tmp_path / "data", frames=6)
+    res = run_i2ploc("train", "-d", str(data), "--set", "loss.kind=triplet", "--set", "model.family=ae_spherical",
+                     "--set", "train.batch_size=2", "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    assert_one_error_line(res, code=2, needle="loss.kind=triplet: 0 of 6 train frames")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "mlruns").exists()
