@@ -102,9 +102,11 @@ _RUN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "eval": {"batch_size": 32},
     },
     "tiny": {
-        # Yaw augmentation and 10 epochs: what the learning check (benchmarks/bench_learning.py)
-        # needed on the default synthetic world; without it the tiny model overfits its 1,194 pairs.
-        "data": {"num_points": 2048, "workers": 0, "augment_yaw": True},
+        # No yaw augmentation and no colour jitter on the zoned synthetic world (BENCHMARKS.md, learning
+        # check): the evaluation never needs rotation invariance (queries and database share the
+        # driving direction), and hue jitter would erase the zone colours that go with geometry.
+        # Measured on 8 short train worlds: val R@20 after 1 epoch 0.867 without vs 0.648 with yaw.
+        "data": {"num_points": 2048, "workers": 0, "augment_yaw": False, "color_jitter": 0.0},
         "train": {"epochs": 10, "batch_size": 16, "grad_accum": 1, "optimizer": "adamw", "lr_image": 1e-3,
                   "lr_point": 1e-3, "lr_aggregator": 2e-3, "weight_decay": 0.01, "weight_decay_aggregator": 0.01,
                   "warmup_epochs": 1, "warmup_start_lr": 1e-4, "min_lr": 1e-5, "log_every": 5},

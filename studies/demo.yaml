@@ -4,10 +4,11 @@ name: demo
 description: "Demo: saliency and relation losses on the tiny preset (synthetic data)"
 base:
   preset: tiny
-  # a smaller world than the default data/synth (3 sequences: train, val, test; written by
-  # `i2ploc demo` when absent) so that data + 6 runs fit in 10 minutes on 2 CPU cores
+  # the demo's world (written by `i2ploc demo` when absent; orchestrator/cli/demo.py sizes it):
+  # 6 short training worlds (768 pairs), validation and test 2 long worlds each (one urban, one
+  # highway; ~318 queries per split), so that data + 6 runs fit in 10 minutes on 2 CPU cores
   data: {path: data/demo, workers: 0}
-  train: {epochs: 4}
+  train: {epochs: 5}
 seeds: [0, 1]
 baseline: none
 switches:

@@ -17,11 +17,15 @@ from orchestrator.uri import absolute, tracking_uri
 log = logging.getLogger(__name__)
 
 DEMO_STUDY = "demo"
-# The demo's world (studies/demo.yaml reads it from data/demo): the tiny render preset with the
-# minimum of sequences (train, val, test) and fewer frames than the default, for the 10-minute budget.
+# The demo's world (studies/demo.yaml reads it from data/demo), sized for the 10-minute budget on
+# 2 cores: many short training worlds (distinct places, cheap) and two long worlds per evaluation
+# split (one urban, one highway; >= 300 queries per split, loops long enough that a random guess
+# rarely lands within 20 m).
 SYNTH_PRESET = "tiny"
-SYNTH_SEQUENCES = 3
-SYNTH_FRAMES = 160
+SYNTH_SEQUENCES = 10  # 6 train, 2 val, 2 test
+SYNTH_FRAMES = 130  # per training sequence
+SYNTH_EVAL_FRAMES = 320  # per val / test sequence: ~159 queries each
+SYNTH_EVAL_SEQUENCES = 2
 SYNTH_SEED = 0
 
 
@@ -43,6 +47,7 @@ def demo(
 
         log.info("generating the synthetic dataset in %s (once)", data)
         synthesize(out=data, preset=SYNTH_PRESET, sequences=SYNTH_SEQUENCES, frames=SYNTH_FRAMES, seed=SYNTH_SEED,
+                   eval_frames=SYNTH_EVAL_FRAMES, eval_sequences=SYNTH_EVAL_SEQUENCES,
                    overwrite=(data / "raw").exists())
     if workers is None and q.parse_devices(devices, workers=None) == ["cpu"]:
         # On CPU, two single-threaded runs side by side use 2 cores better than one run with 2 threads
