@@ -19,7 +19,14 @@ from rich.markup import escape
 
 from orchestrator.log import console, setup_logging
 
-PresetOpt = Annotated[str, typer.Option("--preset", "-p", help="Model/training preset: paper, small or tiny.")]
+
+class Preset(StrEnum):  # orchestrator.config.PRESETS (a test keeps the two equal)
+    paper = "paper"
+    small = "small"
+    tiny = "tiny"
+
+
+PresetOpt = Annotated[Preset, typer.Option("--preset", "-p", help="Model/training preset.")]
 SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", "-s", help="Override a config value, e.g. --set loss.euc_weight=0.5 (repeatable)."),

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.table import Table
 
-from orchestrator.cli.common import QuietOpt, group, quiet_logging
+from orchestrator.cli.common import Preset, QuietOpt, group, quiet_logging
 from orchestrator.log import stdout_console
 
 if TYPE_CHECKING:  # synth imports open3d: only load it when a data command runs
@@ -22,12 +22,6 @@ app = group(help="Generate, prepare, check and inspect datasets.")
 class Panorama(StrEnum):
     rendered = "rendered"
     stitch = "stitch"
-
-
-class RenderPreset(StrEnum):
-    tiny = "tiny"
-    small = "small"
-    paper = "paper"
 
 
 def synth_table(summary: SynthSummary) -> Table:
@@ -46,7 +40,7 @@ def synth_table(summary: SynthSummary) -> Table:
 @app.command("synth")
 def synth(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder: raw/ (KITTI-360 layout) + the prepared dataset.")],
-    preset: Annotated[RenderPreset, typer.Option("--preset", "-p", help="Render sizes.")] = RenderPreset.tiny,
+    preset: Annotated[Preset, typer.Option("--preset", "-p", help="Render sizes (as the model presets).")] = Preset.tiny,
     sequences: Annotated[int, typer.Option("--sequences", "-n", min=1, help="Sequences (worlds); the last two are val and test.")] = 5,
     seed: Annotated[int, typer.Option("--seed", help="World seed: the same seed gives the same bytes.")] = 0,
     frames: Annotated[int | None, typer.Option("--frames", min=4, help="Frames per sequence (default: by preset).")] = None,

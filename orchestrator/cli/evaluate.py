@@ -24,13 +24,16 @@ def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: Da
              split: SplitOpt = Split.test, quiet: QuietOpt = False) -> None:
     """Evaluate a checkpoint (Recall@N both directions, max F1, AP) and log an evaluation run."""
     from orchestrator import preflight
-    from orchestrator.runner import evaluate_checkpoint
 
     quiet_logging(quiet)
-    if checkpoint is not None and run_id is None:
+    if (checkpoint is None) == (run_id is None):
+        raise UserError("give exactly one of --run-id and --checkpoint")
+    if checkpoint is not None:
         preflight.check_checkpoint(checkpoint)
     if data is not None:
         preflight.check_data(data)
+    from orchestrator.runner import evaluate_checkpoint  # torch, mlflow: once the inputs are known to be good
+
     try:
         out = evaluate_checkpoint(checkpoint=checkpoint, train_run_id=run_id, data=data, split=split.value)
     except UserError:

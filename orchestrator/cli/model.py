@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from orchestrator.cli.common import PresetOpt, SetOpt, group
+from orchestrator.cli.common import Preset, PresetOpt, SetOpt, group
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
 
@@ -57,7 +57,7 @@ def _millions(n: int) -> str:
 
 @app.command("summary")
 def summary(
-    preset: PresetOpt = "tiny",
+    preset: PresetOpt = Preset.tiny,
     set_: SetOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout instead of a table.")] = False,
 ) -> None:
@@ -66,7 +66,7 @@ def summary(
     from models.image_tower import CheckpointError
     from orchestrator.config import parse_set_options, resolve_config
 
-    cfg = resolve_config(preset=preset, overrides=parse_set_options(set_ or []))
+    cfg = resolve_config(preset=preset.value, overrides=parse_set_options(set_ or []))
     try:
         model = build_model(cfg.model)
     except CheckpointError as err:

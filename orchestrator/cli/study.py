@@ -135,12 +135,12 @@ def work(name: NameArg, storage: Annotated[str, typer.Option("--storage", help="
 
 def launch(name: str, *, workers: int | None, devices: str | None, storage: str | None, quiet: bool,
             launch: str) -> None:
-    from orchestrator import launch as ln
-
     quiet_logging(quiet)
     s = load_checked(name)
     preflight_study(s)
     on_interrupt(same_command())
+    from orchestrator import launch as ln  # mlflow, optuna: once the study is known to be runnable
+
     live = None if quiet or not console.is_terminal else Live(console=console, refresh_per_second=4, transient=False)
     seen: list[str] = []
 
@@ -181,12 +181,15 @@ def launch(name: str, *, workers: int | None, devices: str | None, storage: str 
 def preflight_study(s: st.Study) -> None:
     """Before any worker starts: every run's data, batch and pretrained weights; the output folders."""
     from orchestrator import preflight
-    from orchestrator.launch import finished_hashes
     from orchestrator.uri import sqlite_path, tracking_uri
 
-    done = finished_hashes(s)
-    todo = [r.config for r in s.unique_runs() if r.config_hash not in done]
     store = sqlite_path(tracking_uri())
+    done: set[str] = set()
+    if store is None or store.is_file():  # no store file yet: nothing finished (asking MLflow would create it)
+        from orchestrator.launch import finished_hashes
+
+        done = finished_hashes(s)
+    todo = [r.config for r in s.unique_runs() if r.config_hash not in done]
     outputs = [Path("mlruns"), *([store.parent] if store else [])]
     preflight.check_runs(todo, outputs=outputs)
 

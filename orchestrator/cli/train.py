@@ -11,6 +11,7 @@ from rich.table import Table
 
 from orchestrator.cli.common import (
     DataOpt,
+    Preset,
     PresetOpt,
     QuietOpt,
     SetOpt,
@@ -46,7 +47,7 @@ def metrics_table(metrics: dict[str, float], *, title: str) -> Table:
 
 
 def train(
-    preset: PresetOpt = "tiny",
+    preset: PresetOpt = Preset.tiny,
     data: DataOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = None,
@@ -71,7 +72,7 @@ def train(
         overrides = parse_set_options(set_ or [])
         if data is not None:
             overrides["data.path"] = data
-        cfg = resolve_config(preset=preset, overrides=overrides)
+        cfg = resolve_config(preset=preset.value, overrides=overrides)
         name = f"{cfg.preset}-{config_hash(cfg)}-{time.strftime('%Y%m%d-%H%M%S')}"
         folder = run_dir or Path("outputs") / "runs" / name
     store = sqlite_path(tracking_uri())

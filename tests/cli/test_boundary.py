@@ -125,3 +125,14 @@ def test_every_help_answers_without_heavy_imports() -> None:
 
 def test_entry_point_is_the_installed_script() -> None:
     assert ENTRY_POINT.read_text().count("orchestrator.cli.main") == 1
+
+
+def test_cli_choices_match_the_library() -> None:
+    from orchestrator.cli.common import Preset
+    from orchestrator.cli.report import ReportFormat
+    from orchestrator.config import PRESETS
+
+    assert {p.value for p in Preset} == set(PRESETS)
+    from orchestrator import report as rp
+
+    assert {f.value for f in ReportFormat} == set(rp.FORMATS)

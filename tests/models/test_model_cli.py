@@ -61,7 +61,6 @@ def test_summary_table_names_every_module() -> None:
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (["--preset", "nope"], "unknown preset 'nope'"),
         (["--set", "model.clusterz=3"], "model.clusterz"),
         (["--set", "model.clusters=0"], "model.clusters"),
         (["--set", "model.pretrained=missing-weights.pt"], "missing-weights.pt: file not found"),

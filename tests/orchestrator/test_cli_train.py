@@ -36,7 +36,7 @@ def _main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str
     (["train", "--set", "train.epoch=3"], "'train.epoch'"),
     (["train", "--set", "train.epochs=-1"], "train.epochs"),
     (["train", "--set", "novalue"], "expected key=value"),
-    (["train", "--preset", "huge"], "unknown preset 'huge'"),
+    (["train", "--preset", "huge"], "'huge' is not one of 'paper', 'small', 'tiny'"),
     (["train", "--data", "/nonexistent/dataset"], "no such folder"),
     (["eval"], "exactly one of --run-id and --checkpoint"),
     (["eval", "--checkpoint", "/nonexistent/best.pt"], "no such file"),

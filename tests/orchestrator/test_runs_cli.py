@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import pytest
 from typer.testing import CliRunner
 
-from orchestrator import tracking
+from orchestrator import tags, tracking
 from orchestrator.cli import runs as runs_cli
 from orchestrator.cli.main import app, main
 from orchestrator.errors import UserError
@@ -43,6 +43,13 @@ def _fill(uri: str) -> None:
         t.log_metrics({R1: r1, "test/recall@10": min(1.0, r1 + 0.3), "test/max_f1": f1, "train/loss": 1.0,
                        "test/3d2d/recall@1": 0.1}, step=8)
         t.terminate(status="FINISHED")
+    # A tuning trial of the same row in the same experiment: not a training run of the study.
+    trial = tracking.start_run(experiment=STUDY, run_name="trial-3", parent_run_id=parent.run_id, uri=uri,
+                               tags={runs_cli.ROW_TAG: "attn", runs_cli.SEED_TAG: "1000", tags.KIND: tags.TRIAL_KIND,
+                                     runs_cli.HASH_TAG: "hashtrial"})
+    trial.log_params({"model.saliency": "True", "train.seed": "1000", "train.epochs": "2", "train.lr_image": "0.01"})
+    trial.log_metrics({R1: 0.77}, step=2)
+    trial.terminate(status="FINISHED")
     parent.terminate(status="FINISHED")
 
 
@@ -64,6 +71,19 @@ def test_compare_lists_differing_params_and_final_metrics(store: str) -> None:
         assert f"{100 * r1:.2f}" in text and f"{f1:.4g}" in text
 
 
+def test_compare_shows_training_runs_unless_kind_widens_it(store: str) -> None:
+    result = CliRunner().invoke(app, ["runs", "compare", STUDY])
+    assert result.exit_code == 0, result.output
+    text = _out(result)
+    assert "3 runs" in text and "77.00" not in text and "train.lr_image" not in text
+    result = CliRunner().invoke(app, ["runs", "compare", STUDY, "--kind", "trial"])
+    assert result.exit_code == 0, result.output
+    assert "1 runs" in _out(result) and "77.00" in _out(result)
+    result = CliRunner().invoke(app, ["runs", "compare", STUDY, "--kind", "all"])
+    assert result.exit_code == 0, result.output
+    assert "4 runs" in _out(result) and "77.00" in _out(result) and "40.00" in _out(result)
+
+
 def test_compare_rows_option_selects_rows(store: str) -> None:
     result = CliRunner().invoke(app, ["runs", "compare", STUDY, "--rows", "attn"])
     assert result.exit_code == 0, result.output
@@ -79,7 +99,7 @@ def test_metric_option_chooses_the_metrics(store: str) -> None:
 
 
 def test_select_runs_orders_by_requested_row_then_seed(store: str) -> None:
-    runs = tracking.find_runs(experiment=STUDY, uri=store)
+    runs = runs_cli.of_kinds(tracking.find_runs(experiment=STUDY, uri=store), [runs_cli.Kind.train])
     chosen = runs_cli.select_runs(runs, rows=["attn", "none"], study=STUDY)
     assert [(r.tags[runs_cli.ROW_TAG], r.tags[runs_cli.SEED_TAG]) for r in chosen] == [
         ("attn", "0"), ("none", "0"), ("none", "1")]

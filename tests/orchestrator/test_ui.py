@@ -101,3 +101,52 @@ def test_cli_ui_prints_addresses_and_ctrl_c_stops(project: Path) -> None:
     for p in (port, port + 1):
         with pytest.raises(OSError):
             socket.create_connection(("127.0.0.1", p), timeout=2).close()
+
+
+def _entry_point() -> str:
+    return str(Path(sys.executable).parent / "i2ploc")
+
+
+@pytest.mark.parametrize("taken", ["mlflow", "dashboard"])
+def test_taken_port_is_one_line_before_anything_starts(project: Path, taken: str) -> None:
+    port = _free_port()
+    with socket.socket() as blocker:
+        blocker.bind(("127.0.0.1", port if taken == "mlflow" else port + 1))
+        blocker.listen()
+        before = sorted(p.name for p in (project / "mlruns").rglob("*"))
+        proc = subprocess.run([_entry_point(), "ui", "--port", str(port)], cwd=project, capture_output=True,
+                              text=True, timeout=60, env={**os.environ})
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    busy = port if taken == "mlflow" else port + 1
+    assert len(lines) == 1 and f"127.0.0.1:{busy} is already in use" in lines[0] and "--port" in lines[0]
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert sorted(p.name for p in (project / "mlruns").rglob("*")) == before  # nothing started, nothing written
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_cli_ui_stops_both_servers_on_sigterm_and_sighup(project: Path, sig: signal.Signals) -> None:
+    port = _free_port()
+    proc = subprocess.Popen([_entry_point(), "ui", "--port", str(port)], cwd=project, env={**os.environ},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, text=True)
+    try:
+        assert proc.stdout is not None
+        t0, out = time.time(), ""
+        while time.time() - t0 < 180 and "Ctrl-C" not in out:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            out += line
+        assert f"http://127.0.0.1:{port + 1}" in out, out
+        proc.send_signal(sig)  # to the ui process only, as `kill PID` or a closed terminal does
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    for p in (port, port + 1):  # both children gone: nothing answers, and the ports can be bound again
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", p), timeout=2).close()
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", p))
