@@ -30,6 +30,7 @@ from orchestrator.data.lineage import describe as describe_dataset
 from orchestrator.errors import StopRun, UserError
 from orchestrator.evaluate import EvalResult
 from orchestrator.train import (
+    EVAL_PRECISION,
     TrainingDiverged,
     apply_threads,
     encode_normalised,
@@ -196,11 +197,10 @@ def evaluate_test_split(cfg: RunConfig, *, datasets: Any, checkpoint: Path, plot
     from models.i2ploc import build_model  # torch: loaded by train anyway
 
     dev = resolve_device(device)
-    precision = resolve_precision(cfg.train.precision, device=dev)
     best = load_weights(checkpoint)
     model = build_model(cfg.model).to(dev)
     model.load_state_dict(best["model"])
-    enc = encode_normalised(model=model, split=datasets.test, cfg=cfg, device=dev, precision=precision)
+    enc = encode_normalised(model=model, split=datasets.test, cfg=cfg, device=dev)  # fp32 (EVAL_PRECISION)
     result = evaluate_encoded(enc=enc, cfg=cfg)
     diagnostics = write_diagnostics(model=model, split=datasets.test, enc=enc, result=result, cfg=cfg,
                                     out_dir=plots_dir)
@@ -327,15 +327,15 @@ def evaluate_checkpoint(
     train_run_id = train_run_id or ckpt.get("mlflow_run_id") or None
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
     dev = resolve_device(device)
-    precision = resolve_precision(cfg.train.precision, device=dev)
     model = build_model(cfg.model).to(dev)
     model.load_state_dict(ckpt["model"])
     eval_split = getattr(datasets, split)
-    enc = encode_normalised(model=model, split=eval_split, cfg=cfg, device=dev, precision=precision)
+    enc = encode_normalised(model=model, split=eval_split, cfg=cfg, device=dev)  # fp32 (EVAL_PRECISION)
     result = evaluate_encoded(enc=enc, cfg=cfg)
     metrics = {f"{split}/{k}": float(v) for k, v in result.metrics.items()}
     tags = {T.KIND: T.EVAL_KIND, T.CHECKPOINT: str(Path(checkpoint).resolve()), T.SPLIT: split,
-            T.CONFIG_HASH: config_hash(cfg), T.DATA: cfg.data.path, **protocol_tags(cfg)}
+            T.CONFIG_HASH: config_hash(cfg), T.DATA: cfg.data.path, **protocol_tags(cfg),
+            **numerics_tags(device=dev, precision=EVAL_PRECISION)}
     if train_run_id:
         tags[EVALUATED_RUN_TAG] = train_run_id
     tracker = tracking.start_run(experiment=experiment, run_name=f"eval-{split}-{Path(checkpoint).stem}", tags=tags)

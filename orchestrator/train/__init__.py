@@ -16,6 +16,7 @@ from orchestrator.train.checkpoint import (
     set_rng_state,
 )
 from orchestrator.train.encode import (
+    EVAL_PRECISION,
     encode_normalised,
     encode_split,
     evaluate_encoded,
@@ -28,7 +29,7 @@ from orchestrator.train.optim import GroupSpec, build_optimizer, lr_at
 from orchestrator.train.precision import autocast, bf16_pays_on_cpu, resolve_device, resolve_precision
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "GroupSpec", "TrainResult", "TrainingDiverged", "apply_threads", "autocast", "bf16_pays_on_cpu",
+    "CHECKPOINT_FORMAT", "EVAL_PRECISION", "GroupSpec", "TrainResult", "TrainingDiverged", "apply_threads", "autocast", "bf16_pays_on_cpu",
     "build_optimizer", "encode_normalised", "encode_split", "evaluate_encoded", "evaluate_model", "load_checkpoint",
     "load_weights", "lr_at", "numerics_tags", "prefixed", "read_run_id", "resolve_device", "resolve_precision", "rng_state", "save_atomic",
     "seed_everything", "set_rng_state", "train",

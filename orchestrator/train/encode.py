@@ -19,6 +19,10 @@ from orchestrator import evaluate
 from orchestrator.config import RunConfig
 from orchestrator.train.precision import autocast
 
+# Validation, the test split and `i2ploc eval` encode in fp32 whatever the training precision, so
+# that reported numbers do not depend on whether the machine has bf16 units (issue 15 item 2).
+EVAL_PRECISION = "fp32"
+
 
 def make_loader(ds: Dataset, *, batch_size: int, shuffle: bool, seed: int, workers: int, drop_last: bool = False
                 ) -> DataLoader:
@@ -67,8 +71,8 @@ def encode_split(*, model: SaliencyI2PLoc, split: Any, batch_size: int, device: 
     return enc
 
 
-def encode_normalised(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
-                      ) -> dict[str, np.ndarray]:
+def encode_normalised(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device,
+                      precision: str = EVAL_PRECISION) -> dict[str, np.ndarray]:
     """`encode_split` with unit-length descriptors: what evaluation and the diagnostics both take."""
     enc = encode_split(model=model, split=split, batch_size=cfg.eval.batch_size, device=device, precision=precision,
                        workers=cfg.data.workers)
@@ -86,8 +90,8 @@ def evaluate_encoded(*, enc: Mapping[str, np.ndarray], cfg: RunConfig) -> evalua
                                    image_groups=enc.get("img_seq"), point_groups=enc.get("pc_seq"))
 
 
-def evaluate_model(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device, precision: str
-                   ) -> evaluate.EvalResult:
+def evaluate_model(*, model: SaliencyI2PLoc, split: Any, cfg: RunConfig, device: torch.device,
+                   precision: str = EVAL_PRECISION) -> evaluate.EvalResult:
     return evaluate_encoded(enc=encode_normalised(model=model, split=split, cfg=cfg, device=device,
                                                   precision=precision), cfg=cfg)
 

@@ -149,7 +149,7 @@ def train(
 
     def validate(epoch: int) -> dict[str, float]:
         nonlocal best_metric, best_epoch
-        res = evaluate_model(model=model, split=datasets.val, cfg=cfg, device=dev, precision=precision)
+        res = evaluate_model(model=model, split=datasets.val, cfg=cfg, device=dev)  # fp32 (EVAL_PRECISION)
         metrics = prefixed(res.metrics, "val")
         history.append(metrics)
         value = metrics.get(select_key)
