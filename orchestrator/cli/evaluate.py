@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from orchestrator.cli.common import DataOpt, QuietOpt, Split, print_error, quiet_logging
+from orchestrator.cli.common import DataOpt, DevicesOpt, QuietOpt, Split, print_error, quiet_logging
 from orchestrator.cli.train import metrics_table
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
@@ -21,13 +21,14 @@ SplitOpt = Annotated[Split, typer.Option("--split", help="The split to evaluate.
 
 
 def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: DataOpt = None,
-             split: SplitOpt = Split.test, quiet: QuietOpt = False) -> None:
+             split: SplitOpt = Split.test, devices: DevicesOpt = None, quiet: QuietOpt = False) -> None:
     """Evaluate a checkpoint (Recall@N both directions, max F1, AP) and log an evaluation run."""
     from orchestrator import preflight
 
     quiet_logging(quiet)
     if (checkpoint is None) == (run_id is None):
         raise UserError("give exactly one of --run-id and --checkpoint")
+    device = eval_device(devices)
     if checkpoint is not None:
         preflight.check_checkpoint(checkpoint)
     if data is not None:
@@ -35,7 +36,8 @@ def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: Da
     from orchestrator.runner import evaluate_checkpoint  # torch, mlflow: once the inputs are known to be good
 
     try:
-        out = evaluate_checkpoint(checkpoint=checkpoint, train_run_id=run_id, data=data, split=split.value)
+        out = evaluate_checkpoint(checkpoint=checkpoint, train_run_id=run_id, data=data, split=split.value,
+                                  device=device)
     except UserError:
         raise
     except Exception as err:  # a failed evaluation (not the input: that was checked above): exit 1, one line
@@ -45,3 +47,15 @@ def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: Da
     stdout_console.print(metrics_table(out.metrics, title=f"{split.value} of {out.checkpoint}"))
     linked = f" (of training run {out.train_run_id})" if out.train_run_id else ""
     stdout_console.print(f"evaluation run {out.run_id}{linked}")
+
+
+def eval_device(devices: str | None) -> str | None:
+    """`--devices` of an evaluation: cpu or one GPU index (None: the runner's default)."""
+    if devices is None:
+        return None
+    value = devices.strip().lower()
+    if value == "cpu":
+        return "cpu"
+    if value.isdigit():
+        return f"cuda:{int(value)}"
+    raise UserError(f"--devices {devices!r}: an evaluation runs on one device: cpu or one GPU index like 0")

@@ -188,6 +188,7 @@ CASES = [
          "does not fit the image tower", _torch_file("w.pt", _other_state_dict), marks=slow),
     # ---------------------------------------------------------------- eval: checkpoints
     Case("eval-neither", ("eval",), "exactly one of --run-id and --checkpoint"),
+    Case("eval-two-devices", ("eval", "--checkpoint", "{proj}/best.pt", "--devices", "0,1"), "one device"),
     Case("eval-missing-checkpoint", ("eval", "--checkpoint", "{proj}/best.pt"), "no such file"),
     Case("eval-text-checkpoint", ("eval", "--checkpoint", "{proj}/best.pt"), "not an i2ploc checkpoint",
          _write("best.pt", "hello\n"), marks=slow),
