@@ -73,6 +73,11 @@ def _no_dataset_yaml(proj: Path, data: Path) -> None:
     (data / "dataset.yaml").unlink()
 
 
+def _nan_submap(proj: Path, data: Path) -> None:
+    path = data / "s_train" / "submaps" / "0001.bin"
+    np.full((256, 4), np.nan, dtype=np.float32).tofile(path)  # the right size: only reading it tells
+
+
 def _corrupt_png(proj: Path, data: Path) -> None:
     (data / "s_train" / "images" / "0003.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"not a png" * 10)
 
@@ -237,6 +242,10 @@ CASES = [
                                      "train.epochs=1", "--set", "train.batch_size=2", "--set", "data.num_points=256",
                                      "--set", "eval.diagnostics=false"),
          "FAILED", _corrupt_png, code=1, marks=slow),
+    Case("train-all-nan-submap", ("train", "--data", "{data}", "--run-dir", "{proj}/run", "-q", "--set",
+                                  "train.epochs=1", "--set", "train.batch_size=2", "--set", "data.num_points=256",
+                                  "--set", "eval.diagnostics=false"),
+         "0001.bin", _nan_submap, code=1, marks=slow),
 ]
 
 

@@ -125,10 +125,12 @@ def test_taken_port_is_one_line_before_anything_starts(project: Path, taken: str
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_cli_ui_stops_both_servers_on_sigterm_and_sighup(project: Path, sig: signal.Signals) -> None:
+@pytest.mark.parametrize(("sig", "remote"), [(signal.SIGTERM, False), (signal.SIGHUP, False), (signal.SIGTERM, True)])
+def test_cli_ui_stops_its_servers_on_sigterm_and_sighup(project: Path, sig: signal.Signals, remote: bool) -> None:
+    # remote: MLFLOW_TRACKING_URI names a server already, so only optuna-dashboard is started (quicker)
     port = _free_port()
-    proc = subprocess.Popen([_entry_point(), "ui", "--port", str(port)], cwd=project, env={**os.environ},
+    env = {**os.environ, **({"MLFLOW_TRACKING_URI": f"http://127.0.0.1:{_free_port()}"} if remote else {})}
+    proc = subprocess.Popen([_entry_point(), "ui", "--port", str(port)], cwd=project, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, text=True)
     try:
         assert proc.stdout is not None
@@ -145,7 +147,7 @@ def test_cli_ui_stops_both_servers_on_sigterm_and_sighup(project: Path, sig: sig
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    for p in (port, port + 1):  # both children gone: nothing answers, and the ports can be bound again
+    for p in (port + 1,) if remote else (port, port + 1):  # children gone: nothing answers, the ports are free
         with pytest.raises(OSError):
             socket.create_connection(("127.0.0.1", p), timeout=2).close()
         with socket.socket() as s:
