@@ -25,7 +25,6 @@ import io
 import re
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -41,11 +40,13 @@ F1_DEFINITIONS: tuple[str, ...] = ("paper", "place_recognition")
 # (the exact rank of a positive beyond the top k): 2**24 float32 = 64 MiB, 16 queries of a
 # 1M-item database.
 DEFAULT_BLOCK_ELEMENTS = 1 << 24
-# Top-k tiling (benchmarks/bench_eval.py chose them on a 2-core Xeon): a (QUERY_BLOCK x DB_TILE)
-# float32 tile is 16 MiB, the matrix product on it runs near the BLAS peak, and the per-tile
-# bookkeeping (one row maximum, a few argmax passes on the rows that can still improve) is
-# small against the product.
+# Top-k tiling, measured on a 2-core Xeon (1024 x 4096 beat 512 x 8192, 256 x 16384 and
+# 2048 x 2048): a (QUERY_BLOCK x DB_TILE) float32 tile is 16 MiB, the matrix product on it runs
+# near the BLAS peak, and the per-tile bookkeeping (one row maximum, a few argmax passes on the
+# rows that can still improve) is small against the product. Fewer queries than threads x
+# QUERY_BLOCK are split into smaller blocks (not below MIN_QUERY_BLOCK) so every thread works.
 QUERY_BLOCK = 1024
+MIN_QUERY_BLOCK = 64
 DB_TILE = 4096
 
 
@@ -209,12 +210,14 @@ def top_k(
     top_sim = np.zeros((n_q, k), dtype=np.float32)
 
     def run_block(start: int) -> None:
-        stop = min(n_q, start + query_block)
+        stop = min(n_q, start + block)
         idx, val = _top_k_tiled(q[start:stop], db, k=k, bounds=bounds)
         top_idx[start:stop], top_sim[start:stop] = idx, val
 
-    starts = range(0, n_q, query_block)
-    n_threads = min(threads or _blas_threads(), len(starts))
+    wanted = threads or _blas_threads()
+    block = max(1, min(query_block, max(MIN_QUERY_BLOCK, -(-n_q // wanted))))
+    starts = range(0, n_q, block)
+    n_threads = min(wanted, len(starts))
     if n_threads <= 1:
         for start in starts:
             run_block(start)
@@ -569,8 +572,8 @@ def evaluate_split(
                                         point_descriptors=pc_d[pc], point_positions=pc_p[pc], **common)
                  for g, (im, pc) in zip(names, groups, strict=True)}
     pool = dict(recall_ns=recall_ns, no_positive=no_positive, f1=f1)
-    i2p = _pooled([(im, pc, res.image_to_points) for (im, pc), res in zip(groups, per_group.values())],
+    i2p = _pooled([(im, pc, res.image_to_points) for (im, pc), res in zip(groups, per_group.values(), strict=True)],
                   qpos=img_p, dpos=pc_p, **pool)
-    p2i = _pooled([(pc, im, res.points_to_image) for (im, pc), res in zip(groups, per_group.values())],
+    p2i = _pooled([(pc, im, res.points_to_image) for (im, pc), res in zip(groups, per_group.values(), strict=True)],
                   qpos=pc_p, dpos=img_p, **pool)
     return EvalResult(image_to_points=i2p, points_to_image=p2i, per_group=per_group)
