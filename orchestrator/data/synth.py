@@ -830,15 +830,18 @@ def _pose_line(frame: int, m: np.ndarray) -> str:
     return f"{frame} " + " ".join(f"{v:.10f}" for v in m.ravel()) + "\n"
 
 
-def world_for(*, preset: str, index: int, seed: int, frames: int) -> tuple[World, np.ndarray, float]:
+def world_for(*, preset: str, index: int, seed: int, frames: int, spacing: float | None = None
+              ) -> tuple[World, np.ndarray, float]:
     """The world, the T_world<-imu of every frame and the loop perimeter of sequence `index`
-    (a pure function of its arguments: tests rebuild the scene a dataset was rendered from)."""
+    (a pure function of its arguments: tests rebuild the scene a dataset was rendered from).
+    `spacing`: mean metres between frames (default: the preset's)."""
     spec = RENDER_PRESETS[preset]
+    step = spec.spacing if spacing is None else spacing
     rng = np.random.default_rng([seed, index, 0])
     # The loop is 1/1.25 of the drive, so the last fifth of the drive revisits the start.
-    perimeter = max((frames - UNPOSED_HEAD) * spec.spacing / 1.25, 150.0)
+    perimeter = max((frames - UNPOSED_HEAD) * step / 1.25, 150.0)
     world = build_world(rng=rng, style=sequence_style(index=index), perimeter=perimeter)
-    poses = trajectory(world=world, rng=rng, frames=frames, spacing=spec.spacing)
+    poses = trajectory(world=world, rng=rng, frames=frames, spacing=step)
     return world, poses, perimeter
 
 
@@ -862,13 +865,14 @@ class _Chunk:
     stop: int  # one past the last frame
 
 
-def render_chunk(*, raw: Path, chunk: _Chunk, preset: str, frames: int, seed: int, threads: int = 0) -> float:
+def render_chunk(*, raw: Path, chunk: _Chunk, preset: str, frames: int, seed: int, threads: int = 0,
+                 spacing: float | None = None) -> float:
     """Render and write frames [start, stop) of one sequence (its world is rebuilt from the seed,
     so chunks are independent). Returns the seconds it took."""
     t0 = time.perf_counter()
     sensors = sensors_for(preset=preset)
     name = SEQUENCE_NAME.format(chunk.index)
-    world, poses, _ = world_for(preset=preset, index=chunk.index, seed=seed, frames=frames)
+    world, poses, _ = world_for(preset=preset, index=chunk.index, seed=seed, frames=frames, spacing=spacing)
     velo_dir = raw / "data_3d_raw" / name / "velodyne_points" / "data"
     pano_dir = raw / "data_2d_pano" / name
     cam_dirs = {cam: raw / "data_2d_raw" / name / cam / "data_rgb" for cam in sensors.fisheyes}
@@ -885,11 +889,12 @@ def render_chunk(*, raw: Path, chunk: _Chunk, preset: str, frames: int, seed: in
     return time.perf_counter() - t0
 
 
-def write_poses(*, raw: Path, index: int, preset: str, frames: int, seed: int) -> SequenceSummary:
+def write_poses(*, raw: Path, index: int, preset: str, frames: int, seed: int,
+                spacing: float | None = None) -> SequenceSummary:
     """poses.txt (T_world<-imu) and cam0_to_world.txt (T_world<-rectified cam0) of one sequence;
     the standing start (UNPOSED_HEAD frames) gets no pose, like the real data."""
     name = SEQUENCE_NAME.format(index)
-    world, poses, perimeter = world_for(preset=preset, index=index, seed=seed, frames=frames)
+    world, poses, perimeter = world_for(preset=preset, index=index, seed=seed, frames=frames, spacing=spacing)
     rect = np.eye(4)
     rect[:3, :3] = rig.R_RECT_00
     rect_to_pose = rig.CAM_TO_POSE["image_00"] @ np.linalg.inv(rect)
@@ -910,13 +915,17 @@ def _tree_bytes(folder: Path) -> int:
 
 def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int | None = None,
                prepare: bool = True, panorama: str = "rendered", overwrite: bool = False,
-               workers: int = 0, eval_frames: int | None = None, eval_sequences: int = 1) -> SynthSummary:
+               workers: int = 0, eval_frames: int | None = None, eval_sequences: int = 1,
+               train_spacing: float | None = None) -> SynthSummary:
     """Generate `sequences` worlds into out/raw (KITTI-360 layout) and, with `prepare`, the
     prepared dataset in `out` (the last `eval_sequences` are test, the ones before them val).
 
     `frames` per sequence (default: the preset's); `eval_frames` gives the val and test sequences
     another length (many short training worlds = many distinct places, cheaply; long evaluation
-    worlds = enough queries). Without `prepare` there are no splits and every sequence has `frames`.
+    worlds = enough queries). `train_spacing` (metres between training frames, default the preset's):
+    frames further apart show more distinct places for the same rendering cost (consecutive frames
+    ~2 m apart mostly repeat one place). Without `prepare` there are no splits and every sequence
+    has `frames` and the preset's spacing.
 
     out/raw appears only complete: it is built under a temporary name beside it and renamed.
     `workers` = processes rendering chunks of CHUNK_FRAMES frames and then preparing sequences
@@ -938,6 +947,9 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
     splits = default_splits(names=names, eval_sequences=eval_sequences) if prepare else {}
     seq_frames = [eval_frames if eval_frames is not None and splits.get(n) in ("val", "test") else n_frames
                   for n in names]
+    if train_spacing is not None and train_spacing <= 0:
+        raise UserError(f"train_spacing {train_spacing}: must be positive")
+    seq_spacing = [train_spacing if splits.get(n) == "train" else None for n in names]
     out = Path(out)
     raw = out / "raw"
     for existing in (raw, out / "dataset.yaml") if prepare else (raw,):
@@ -956,14 +968,14 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
         if n_workers == 1:
             for chunk in chunks:
                 seconds[chunk.index] += render_chunk(chunk=chunk, threads=0, frames=seq_frames[chunk.index],
-                                                     **common)
+                                                     spacing=seq_spacing[chunk.index], **common)
                 _log_chunk(chunk, seq_frames[chunk.index])
         else:
             # spawn, not fork: open3d's thread pool may already be running in this process.
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
-                futures = [pool.submit(render_chunk, chunk=chunk, threads=1, frames=seq_frames[chunk.index], **common)
-                           for chunk in chunks]
+                futures = [pool.submit(render_chunk, chunk=chunk, threads=1, frames=seq_frames[chunk.index],
+                                       spacing=seq_spacing[chunk.index], **common) for chunk in chunks]
                 try:
                     for chunk, fut in zip(chunks, futures, strict=True):
                         seconds[chunk.index] += fut.result()
@@ -971,8 +983,8 @@ def synthesize(*, out: Path, preset: str, sequences: int, seed: int, frames: int
                 except BaseException:
                     pool.shutdown(cancel_futures=True)  # do not render what will be deleted
                     raise
-        summaries = [replace(write_poses(index=i, frames=seq_frames[i], **common), seconds=seconds[i])
-                     for i in range(sequences)]
+        summaries = [replace(write_poses(index=i, frames=seq_frames[i], spacing=seq_spacing[i], **common),
+                             seconds=seconds[i]) for i in range(sequences)]
         if raw.exists():
             old = Path(tempfile.mkdtemp(dir=out, prefix=".raw.old-"))
             os.replace(raw, old / "raw")

@@ -243,6 +243,12 @@ def test_evaluation_worlds_can_be_longer_and_split_by_two(tmp_path) -> None:
     assert {synth.sequence_style(index=i).name for i in (1, 2)} == {"urban", "highway"}
     with pytest.raises(UserError, match="needs >= 5"):
         synth.default_splits(names=list("abcd"), eval_sequences=2)
+    # Training frames further apart: more distinct places for the same number of frames.
+    _, poses, perimeter = synth.world_for(preset="tiny", index=0, seed=0, frames=200, spacing=4.5)
+    steps = np.linalg.norm(np.diff(poses[synth.UNPOSED_HEAD:, :2, 3], axis=0), axis=1)
+    assert 3.6 < np.median(steps) < 5.4 and 3.5 < steps.min() and perimeter == pytest.approx(198 * 4.5 / 1.25)
+    with pytest.raises(UserError, match="train_spacing"):
+        synth.synthesize(out=tmp_path / "x", preset="tiny", sequences=3, seed=0, train_spacing=0.0)
 
 
 @pytest.mark.slow  # renders and prepares 5 small sequences
