@@ -24,7 +24,14 @@ from typing import Any
 
 from orchestrator import tags as T
 from orchestrator import tracking
-from orchestrator.config import RunConfig, config_hash, config_to_yaml, flatten_config
+from orchestrator.config import (
+    RunConfig,
+    config_hash,
+    config_to_yaml,
+    flatten_config,
+    set_dotted,
+    validate_tree,
+)
 from orchestrator.data.datasets import build_datasets
 from orchestrator.data.lineage import describe as describe_dataset
 from orchestrator.errors import StopRun, UserError
@@ -287,6 +294,7 @@ class EvalOutcome:
 def evaluate_checkpoint(
     *, checkpoint: Path | None = None, train_run_id: str | None = None, data: str | None = None,
     split: str = "test", device: str | None = None, work_dir: Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> EvalOutcome:
     """Evaluate a best/last checkpoint on a split and log it as an evaluation run.
 
@@ -324,6 +332,11 @@ def evaluate_checkpoint(
     cfg = RunConfig.model_validate(ckpt["config"])
     if data is not None:
         cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": data})})
+    if overrides:  # `eval --set` (eval.* / data.* keys: the checkpoint fixes the model)
+        tree = cfg.model_dump(mode="json")
+        for key, value in overrides.items():
+            set_dotted(tree, key, value, source="--set")
+        cfg = validate_tree(tree, source="--set")
     train_run_id = train_run_id or ckpt.get("mlflow_run_id") or None
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
     dev = resolve_device(device)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from orchestrator.cli.common import DataOpt, DevicesOpt, QuietOpt, Split, print_error, quiet_logging
+from orchestrator.cli.common import DataOpt, DevicesOpt, QuietOpt, SetOpt, Split, print_error, quiet_logging
 from orchestrator.cli.train import metrics_table
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
@@ -21,14 +21,23 @@ SplitOpt = Annotated[Split, typer.Option("--split", help="The split to evaluate.
 
 
 def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: DataOpt = None,
-             split: SplitOpt = Split.test, devices: DevicesOpt = None, quiet: QuietOpt = False) -> None:
-    """Evaluate a checkpoint (Recall@N both directions, max F1, AP) and log an evaluation run."""
+             split: SplitOpt = Split.test, devices: DevicesOpt = None, set_: SetOpt = None,
+             quiet: QuietOpt = False) -> None:
+    """Evaluate a checkpoint (Recall@N both directions, max F1, AP) and log an evaluation run.
+
+    --set takes eval.* and data.* keys (e.g. eval.positive_radius=10); the checkpoint fixes the rest."""
     from orchestrator import preflight
+    from orchestrator.config import parse_set_options
 
     quiet_logging(quiet)
     if (checkpoint is None) == (run_id is None):
         raise UserError("give exactly one of --run-id and --checkpoint")
     device = eval_device(devices)
+    overrides = parse_set_options(set_ or [])
+    fixed = [k for k in overrides if not k.startswith(("eval.", "data."))]
+    if fixed:
+        raise UserError(f"--set {fixed[0]}: an evaluation takes eval.* and data.* keys only "
+                        "(the checkpoint fixes the model, the loss and the training)")
     if checkpoint is not None:
         preflight.check_checkpoint(checkpoint)
     if data is not None:
@@ -37,7 +46,7 @@ def evaluate(run_id: RunIdOpt = None, checkpoint: CheckpointOpt = None, data: Da
 
     try:
         out = evaluate_checkpoint(checkpoint=checkpoint, train_run_id=run_id, data=data, split=split.value,
-                                  device=device)
+                                  device=device, overrides=overrides)
     except UserError:
         raise
     except Exception as err:  # a failed evaluation (not the input: that was checked above): exit 1, one line

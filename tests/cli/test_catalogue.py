@@ -194,6 +194,8 @@ CASES = [
     # ---------------------------------------------------------------- eval: checkpoints
     Case("eval-neither", ("eval",), "exactly one of --run-id and --checkpoint"),
     Case("eval-two-devices", ("eval", "--checkpoint", "{proj}/best.pt", "--devices", "0,1"), "one device"),
+    Case("eval-set-model-key", ("eval", "--checkpoint", "{proj}/best.pt", "--set", "model.clusters=3"),
+         "eval.* and data.* keys only"),
     Case("eval-missing-checkpoint", ("eval", "--checkpoint", "{proj}/best.pt"), "no such file"),
     Case("eval-text-checkpoint", ("eval", "--checkpoint", "{proj}/best.pt"), "not an i2ploc checkpoint",
          _write("best.pt", "hello\n"), marks=slow),

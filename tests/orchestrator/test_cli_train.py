@@ -40,6 +40,7 @@ def _main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str
     (["train", "--data", "/nonexistent/dataset"], "no such folder"),
     (["eval"], "exactly one of --run-id and --checkpoint"),
     (["eval", "--checkpoint", "/nonexistent/best.pt"], "no such file"),
+    (["eval", "--checkpoint", "/nonexistent/best.pt", "--set", "model.clusters=3"], "eval.* and data.* keys only"),
 ])
 def test_user_errors_exit_2_with_one_line(argv, needle, capsys, store):
     code, err = _main(argv, capsys)
@@ -66,6 +67,13 @@ def test_train_then_eval_links_the_evaluation_run(tmp_path: Path, tmp_path_facto
     # The same checkpoint on the same split gives the training run's own best validation numbers.
     assert evals[0].metrics["val/recall@1"] == pytest.approx(train_run.metrics["best/val/recall@1"])
     assert "val 2D->3D" in res.output
+    # eval --set reaches the evaluation: with a 1 km radius every database item is a positive
+    res = CliRunner().invoke(app, ["eval", "--run-id", train_run.run_id, "--split", "val", "-q",
+                                   "--set", "eval.positive_radius=1000"])
+    assert res.exit_code == 0, res.output
+    evals = [r for r in tracking.find_runs(experiment="cli-train") if r.tags.get("i2ploc.kind") == "eval"]
+    assert len(evals) == 2 and evals[1].metrics["val/recall@1"] == 1.0
+    assert evals[1].tags["i2ploc.config_hash"] != evals[0].tags["i2ploc.config_hash"]
     # the evaluation run draws its own plots (the checkpoint's config: only those from the descriptors)
     assert sorted(tracking.list_artifacts(evals[0].run_id, "plots")) == [
         "plots/pr_curve.png", "plots/recall_curve.png", "plots/similarity_matrix.png"]
