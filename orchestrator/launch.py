@@ -185,27 +185,36 @@ def run_study(
         return LaunchResult(study=study.name, total=len(runs), finished=len(runs), executed=0, failed=(),
                             wall_s=time.time() - t0, runs_s=0.0, parent_run_id=None, workers=len(slots))
 
-    parent = tracking.start_run(experiment=study.name, run_name=f"{launch} {time.strftime('%Y-%m-%d %H:%M:%S')}",
-                                tags={T.KIND: T.LAUNCH_KIND, T.STUDY: study.name, T.HOST: platform.node(),
-                                      T.STORAGE: qs.kind, T.WORKERS: str(len(slots)),
-                                      T.LAUNCH_PID: str(os.getpid()), T.HEARTBEAT: f"{t0:.0f}"},
-                                description=tracking.study_description(study.spec.description, path=study.path))
-    parent.log_artifact(study.path)
-    parent.log_params({"study.runs": len(runs), "study.todo": len(todo), "study.workers": len(slots),
-                       "study.devices": ",".join(slots)})
-    queue.sync(todo, finished=done_before, retry_failed=launch == "run")
-
+    # The workers start first and import torch while this process creates the parent run and fills
+    # the queue; they wait at the gate for the parent run's id (or a stop when set-up fails).
     threads = w.cpu_threads(len(slots))
     specs = [q.StudyWorkerSpec(index=i, device=d, threads=threads, study=study.name, storage_url=storage,
                                queue_dir=str(queue_dir) if queue_dir else None, experiment=study.name,
-                               parent_run_id=parent.run_id, checkpoints=str(checkpoints or w.CHECKPOINTS),
+                               parent_run_id=None, checkpoints=str(checkpoints or w.CHECKPOINTS),
                                run_fn=run_fn or w.DEFAULT_RUN_FN, tracking_uri=tracking.tracking_uri(),
                                grace_s=grace_s)
              for i, d in enumerate(slots)]
+    events, gate = w.event_queue(), w.gate()
+    procs = q.start_workers(specs, events=events, gate=gate)
+    parent_id = None
+    try:
+        parent = tracking.start_run(
+            experiment=study.name, run_name=f"{launch} {time.strftime('%Y-%m-%d %H:%M:%S')}",
+            tags={T.KIND: T.LAUNCH_KIND, T.STUDY: study.name, T.HOST: platform.node(), T.STORAGE: qs.kind,
+                  T.WORKERS: str(len(slots)), T.LAUNCH_PID: str(os.getpid()), T.HEARTBEAT: f"{t0:.0f}"},
+            description=tracking.study_description(study.spec.description, path=study.path))
+        parent.log_artifact(study.path)
+        parent.log_params({"study.runs": len(runs), "study.todo": len(todo), "study.workers": len(slots),
+                           "study.devices": ",".join(slots)})
+        queue.sync(todo, finished=done_before, retry_failed=launch == "run")
+        parent_id = parent.run_id
+    finally:
+        w.open_gate(gate, parent_id, workers=len(procs))  # None: the workers stop
+        if parent_id is None:  # set-up failed: the workers exit at the gate; no zombies left behind
+            for p in procs:
+                p.join(timeout=w.JOIN_S)
     snap = Snapshot(study=study.name, total=len(runs), started=t0,
                     workers={s.index: WorkerView(device=s.device) for s in specs})
-    events = w.event_queue()
-    procs = q.start_workers(specs, events=events)
     progress = {"runs_s": 0.0, "executed": 0, "last_count": 0.0, "last_beat": time.time()}
 
     def tick(alive: list[bool]) -> None:

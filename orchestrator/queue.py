@@ -21,6 +21,7 @@ Guarantees, and how:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import platform
@@ -234,10 +235,23 @@ class WorkerEvent:
     time: float = field(default_factory=time.time)
 
 
-def worker_main(spec: StudyWorkerSpec, events: Any = None) -> int:
-    """A worker process: pull runs until the queue is empty and nobody else is running. Returns #failed."""
+def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> int:
+    """A worker process: pull runs until the queue is empty and nobody else is running. Returns #failed.
+
+    With a `gate`, the worker was started before the launcher filled the queue (so that importing
+    torch overlaps the launcher's own set-up): it waits there for the parent run id.
+    """
     run_fn = w.prepare_process(spec)  # device and threads bound before torch is imported anywhere here
     from orchestrator import tracking
+
+    if gate is not None:
+        try:
+            parent_run_id = w.wait_gate(gate)
+        except KeyboardInterrupt:  # Ctrl-C before the launch began: nothing to clean up
+            return 0
+        if parent_run_id is None:
+            return 0
+        spec = dataclasses.replace(spec, parent_run_id=parent_run_id)
 
     queue = Queue(open_storage(spec.storage_url, study=spec.study, **spec.storage_kwargs()), study=spec.study)
     name = w.worker_name(spec.index, host=queue.host)
@@ -398,5 +412,5 @@ def _emitter(events: Any, index: int) -> Callable[[WorkerEvent], None]:
     return emit
 
 
-def start_workers(specs: Sequence[StudyWorkerSpec], *, events: Any) -> list[Any]:
-    return w.spawn(worker_main, [(s, events) for s in specs], name="i2ploc-worker")
+def start_workers(specs: Sequence[StudyWorkerSpec], *, events: Any, gate: Any = None) -> list[Any]:
+    return w.spawn(worker_main, [(s, events, gate) for s in specs], name="i2ploc-worker")

@@ -287,6 +287,31 @@ def spawn(target: Callable[..., Any], args: Sequence[tuple[Any, ...]], *, name: 
     return procs
 
 
+def gate() -> Any:
+    """What workers spawned early wait at (they import torch meanwhile) until the launcher has set
+    up what they need: `open_gate` hands each one a value (e.g. the parent run id), or None: stop."""
+    return mp.get_context("spawn").Queue()
+
+
+def open_gate(gate: Any, value: str | None, *, workers: int) -> None:
+    for _ in range(workers):
+        gate.put(value if value is not None else "")
+
+
+def wait_gate(gate: Any) -> str | None:
+    """The launcher's value; None when it says stop or is gone (a launcher killed before it opened the gate)."""
+    import queue as stdlib_queue
+
+    parent = os.getppid()
+    while True:
+        try:
+            value = gate.get(timeout=1.0)
+            return value or None
+        except stdlib_queue.Empty:
+            if os.getppid() != parent:  # re-parented: the launcher died
+                return None
+
+
 def event_queue() -> Any:
     """A queue the workers report progress on (WorkerEvent-like objects)."""
     return mp.get_context("spawn").Queue()
