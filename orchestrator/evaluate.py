@@ -23,7 +23,7 @@ from __future__ import annotations
 import csv
 import io
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
@@ -160,20 +160,20 @@ def retrieve(
             first_rank[r] = hit[0] + 1  # the top-k order is exact, ties included
         else:
             beyond.append(r)
-    step = max(1, block_elements // n_db)
-    for start in range(0, len(beyond), step):
-        rows = np.asarray(beyond[start:start + step])
-        block = q[rows] @ db.T  # (b, N)
-        p_idx = np.empty(len(rows), dtype=np.int64)
-        for j, r in enumerate(rows):
-            pos = positives[r]
-            p_idx[j] = pos[int(np.argmax(block[j, pos]))]  # first maximum = lowest index among tied positives
-        p_sim = block[np.arange(len(rows)), p_idx][:, None]
-        before = np.count_nonzero(block > p_sim, axis=1)
-        before += np.count_nonzero((block == p_sim) & (np.arange(n_db)[None, :] < p_idx[:, None]), axis=1)
+    if beyond:
+        rows = np.asarray(beyond)
+        bounds = _tile_bounds(n_db, DB_TILE)
+        tile = max(hi - lo for lo, hi in bounds)
+        ranks = np.zeros(len(rows), dtype=np.int64)
+
+        def recount(start: int, stop: int) -> None:
+            ranks[start:stop] = _ranks_beyond(q[rows[start:stop]], db, [positives[r] for r in rows[start:stop]],
+                                              bounds=bounds)
+
+        _run_blocks(len(rows), recount, threads=threads, max_block=max(1, min(QUERY_BLOCK, block_elements // tile)))
         # The top k said the positive ranks below k; the recount agrees (k + 1 at least) whatever
         # the BLAS does with a different block shape in the last bit.
-        first_rank[rows] = np.maximum(before + 1, k + 1)
+        first_rank[rows] = np.maximum(ranks, k + 1)
     return Retrieval(top_indices=top_idx, top_similarities=top_sim, first_positive_rank=first_rank,
                      num_positives=num_pos)
 
@@ -203,28 +203,39 @@ def top_k(
     n_q, n_db = len(q), len(db)
     if not (1 <= k <= n_db):
         raise ValueError(f"k must be in [1, {n_db}], got {k=}")
-    tile = max(db_tile, k)
-    n_tiles = max(1, n_db // tile)
-    bounds = [(i * tile, (i + 1) * tile if i < n_tiles - 1 else n_db) for i in range(n_tiles)]
+    bounds = _tile_bounds(n_db, max(db_tile, k))
     top_idx = np.zeros((n_q, k), dtype=np.int64)
     top_sim = np.zeros((n_q, k), dtype=np.float32)
 
-    def run_block(start: int) -> None:
-        stop = min(n_q, start + block)
+    def run_block(start: int, stop: int) -> None:
         idx, val = _top_k_tiled(q[start:stop], db, k=k, bounds=bounds)
         top_idx[start:stop], top_sim[start:stop] = idx, val
 
+    _run_blocks(n_q, run_block, threads=threads, max_block=query_block)
+    return top_idx, top_sim
+
+
+def _tile_bounds(n: int, tile: int) -> list[tuple[int, int]]:
+    """[lo, hi) ranges of about `tile` items covering range(n); the remainder joins the last one
+    (no sliver: a 1-item tile would take the BLAS's matrix-vector path)."""
+    n_tiles = max(1, n // tile)
+    return [(i * tile, (i + 1) * tile if i < n_tiles - 1 else n) for i in range(n_tiles)]
+
+
+def _run_blocks(n: int, fn: Callable[[int, int], None], *, threads: int | None, max_block: int) -> None:
+    """fn(start, stop) over blocks of range(n) on `threads` threads (default: the BLAS's thread
+    count), each with a single-threaded BLAS. Fewer rows than threads x max_block are split into
+    smaller blocks (not below MIN_QUERY_BLOCK) so that every thread works."""
     wanted = threads or _blas_threads()
-    block = max(1, min(query_block, max(MIN_QUERY_BLOCK, -(-n_q // wanted))))
-    starts = range(0, n_q, block)
+    block = max(1, min(max_block, max(MIN_QUERY_BLOCK, -(-n // wanted))))
+    starts = range(0, n, block)
     n_threads = min(wanted, len(starts))
     if n_threads <= 1:
         for start in starts:
-            run_block(start)
-    else:
-        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(n_threads) as pool:
-            list(pool.map(run_block, starts))  # list(): re-raise a worker's exception here
-    return top_idx, top_sim
+            fn(start, min(n, start + block))
+        return
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(n_threads) as pool:
+        list(pool.map(lambda start: fn(start, min(n, start + block)), starts))  # list(): re-raise errors here
 
 
 def _blas_threads() -> int:
@@ -280,6 +291,56 @@ def _insert(idx: np.ndarray, val: np.ndarray, *, rows: np.ndarray, index: np.nda
     shifted_i = np.concatenate([i[:, :1], i[:, :-1]], axis=1)
     val[rows] = np.where(col < at, v, np.where(col == at, value[:, None], shifted_v))
     idx[rows] = np.where(col < at, i, np.where(col == at, index[:, None], shifted_i))
+
+
+def _ranks_beyond(q: np.ndarray, db: np.ndarray, positives: Sequence[np.ndarray], *,
+                  bounds: Sequence[tuple[int, int]]) -> np.ndarray:
+    """1-based rank of each query's best positive over the whole database, exact, in two sweeps.
+
+    Sweep 1 computes the tiles that hold a positive and keeps each query's best positive (the
+    highest similarity, the lower index among equals); sweep 2 computes every tile again and
+    counts what ranks before it: strictly more similar, or equally similar with a lower index.
+    Both sweeps make the same matrix products (same rows, same tiles), so the counts are taken
+    on exactly the values that chose the positive.
+    """
+    m = len(q)
+    rows = np.repeat(np.arange(m), [len(p) for p in positives])
+    cols = np.concatenate([np.asarray(p, dtype=np.int64) for p in positives]) if m else np.zeros(0, np.int64)
+    order = np.argsort(cols, kind="stable")
+    rows, cols = rows[order], cols[order]
+    best = np.full(m, -np.inf, dtype=np.float32)
+    best_idx = np.full(m, np.iinfo(np.int64).max, dtype=np.int64)
+    buf = np.empty((m, max(hi - lo for lo, hi in bounds)), dtype=np.float32)
+
+    def tile_sims(lo: int, hi: int) -> np.ndarray:
+        sims = buf[:, :hi - lo]
+        np.matmul(q, db[lo:hi].T, out=sims)
+        return sims
+
+    for lo, hi in bounds:
+        a, b = np.searchsorted(cols, [lo, hi])
+        if a == b:
+            continue
+        sims = tile_sims(lo, hi)
+        r, c = rows[a:b], cols[a:b]
+        v = sims[r, c - lo]
+        # per row: the best of this tile (highest value, then lowest index), then against the best so far
+        o = np.lexsort((c, -v, r))
+        r, c, v = r[o], c[o], v[o]
+        first = np.r_[True, r[1:] != r[:-1]]
+        r, c, v = r[first], c[first], v[first]
+        better = (v > best[r]) | ((v == best[r]) & (c < best_idx[r]))
+        best[r[better]], best_idx[r[better]] = v[better], c[better]
+    before = np.zeros(m, dtype=np.int64)
+    for lo, hi in bounds:
+        sims = tile_sims(lo, hi)
+        before += np.count_nonzero(sims > best[:, None], axis=1)
+        ties = np.count_nonzero(sims == best[:, None], axis=1)
+        before += np.where(best_idx >= hi, ties, 0)  # equal and earlier: the whole tile precedes the positive
+        inside = np.flatnonzero((best_idx >= lo) & (best_idx < hi) & (ties > 1))
+        for j in inside:  # the positive's own tile, with other equal items: count those before it
+            before[j] += np.count_nonzero(sims[j, :best_idx[j] - lo] == best[j])
+    return before + 1
 
 
 # Columns per row sampled to bound the k-th largest similarity from below (see _top_k_stable).

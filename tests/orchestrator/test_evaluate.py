@@ -282,19 +282,23 @@ def test_tiled_top_k_equals_a_full_stable_sort_with_deliberate_ties(seed):
     assert idx[7].tolist() == list(range(k))
 
 
-def test_retrieve_ranks_equal_a_full_sort_beyond_the_top_k():
+@pytest.mark.parametrize("threads, block_elements", [(1, 1), (2, 10**9)])
+def test_retrieve_ranks_equal_a_full_sort_beyond_the_top_k(threads, block_elements):
+    # 13,000 items = 3 database tiles; few distinct values, so positives tie with other items
+    # before, inside and after their own tile.
     rng = np.random.default_rng(5)
-    n, n_q, k = 5000, 80, 5
+    n, n_q, k = 13_000, 150, 5
     db = (rng.integers(-2, 3, size=(n, 5)) / 2).astype(np.float32)
     q = (rng.integers(-2, 3, size=(n_q, 5)) / 2).astype(np.float32)
     positives = [np.sort(rng.choice(n, size=int(rng.integers(0, 4)), replace=False)) for _ in range(n_q)]
-    ret = ev.retrieve(queries=q, database=db, positives=positives, k=k, block_elements=3 * n)
+    ret = ev.retrieve(queries=q, database=db, positives=positives, k=k, block_elements=block_elements,
+                      threads=threads)
     order = _reference_top_k(q, db, n)
     assert np.array_equal(ret.top_indices, order[:, :k])
     for i, pos in enumerate(positives):
         want = 1 + int(np.flatnonzero(np.isin(order[i], pos))[0]) if len(pos) else 0
-        assert ret.first_positive_rank[i] == want
-    assert (ret.first_positive_rank > k).sum() > 20  # the recount path ran for many queries
+        assert ret.first_positive_rank[i] == want, i
+    assert (ret.first_positive_rank > k).sum() > 50  # the recount path ran for many queries
 
 
 def test_non_finite_descriptors_are_an_error():
