@@ -36,9 +36,8 @@ NoPositivePolicy = Literal["exclude", "fail"]
 F1Definition = Literal["paper", "place_recognition"]
 F1_DEFINITIONS: tuple[str, ...] = ("paper", "place_recognition")
 
-# Elements of the (queries x database) similarity block held at once when whole rows are needed
-# (the exact rank of a positive beyond the top k): 2**24 float32 = 64 MiB, 16 queries of a
-# 1M-item database.
+# Similarities held at once per block of the rank recount (queries whose positive is beyond the
+# top k): 2**24 float32 = 64 MiB, e.g. 4096 queries x one database tile.
 DEFAULT_BLOCK_ELEMENTS = 1 << 24
 # Top-k tiling, measured on a 2-core Xeon (1024 x 4096 beat 512 x 8192, 256 x 16384 and
 # 2048 x 2048): a (QUERY_BLOCK x DB_TILE) float32 tile is 16 MiB, the matrix product on it runs
@@ -132,10 +131,9 @@ def retrieve(
     """Rank the database for each query by dot product; keep the top k and the first positive's rank.
 
     The top k come from `top_k` (tiled, exact, ties to the lower index). The rank of the first
-    positive is exact at any depth: when no positive is among the top k, that query's whole row is
-    computed again (blocks of `block_elements` similarities) and the items ranked before its best
-    positive are counted on those same values (strictly more similar, or equally similar with a
-    lower index).
+    positive is exact at any depth: when no positive is among the top k, the query's rank is
+    recounted over the whole database (`_ranks_beyond`, tiled; at most `block_elements`
+    similarities of such queries held at once).
     """
     q = np.ascontiguousarray(queries, dtype=np.float32)
     db = np.ascontiguousarray(database, dtype=np.float32)
