@@ -37,7 +37,7 @@ F1Definition = Literal["paper", "place_recognition"]
 F1_DEFINITIONS: tuple[str, ...] = ("paper", "place_recognition")
 
 # Similarities held at once per block of the rank recount (queries whose positive is beyond the
-# top k): 2**24 float32 = 64 MiB, e.g. 4096 queries x one database tile.
+# top k): 2**24 float32 = 64 MiB (and at most QUERY_BLOCK queries per block).
 DEFAULT_BLOCK_ELEMENTS = 1 << 24
 # Top-k tiling, measured on a 2-core Xeon (1024 x 4096 beat 512 x 8192, 256 x 16384 and
 # 2048 x 2048): a (QUERY_BLOCK x DB_TILE) float32 tile is 16 MiB, the matrix product on it runs
