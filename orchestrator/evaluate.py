@@ -69,16 +69,20 @@ class QueryRecords:
     top1_similarity: np.ndarray  # (Q,) float32
     top1_distance: np.ndarray  # (Q,) float64, planar metres from the query to its top-1
     has_positive: np.ndarray  # (Q,) bool
+    # (Q,) str, the query's group (sequence) as `group_key` writes it; None without group labels.
+    # The report's per-sequence intervals and paired tests select queries by it.
+    sequence: np.ndarray | None = None
 
     def to_csv(self) -> str:
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
-        writer.writerow(["query", "first_positive_rank", "top1_index", "top1_similarity", "top1_distance",
-                         "has_positive"])
-        for row in zip(self.query_index, self.first_positive_rank, self.top1_index, self.top1_similarity,
-                       self.top1_distance, self.has_positive, strict=True):
+        header = ["query", "first_positive_rank", "top1_index", "top1_similarity", "top1_distance", "has_positive"]
+        writer.writerow(header + (["sequence"] if self.sequence is not None else []))
+        for i, row in enumerate(zip(self.query_index, self.first_positive_rank, self.top1_index, self.top1_similarity,
+                                    self.top1_distance, self.has_positive, strict=True)):
             q, rank, idx, sim, dist, pos = row
-            writer.writerow([int(q), int(rank), int(idx), repr(float(sim)), f"{float(dist):.3f}", int(bool(pos))])
+            out = [int(q), int(rank), int(idx), repr(float(sim)), f"{float(dist):.3f}", int(bool(pos))]
+            writer.writerow(out + ([str(self.sequence[i])] if self.sequence is not None else []))
         return buf.getvalue()
 
 
@@ -506,13 +510,14 @@ def evaluate_direction(
         ranks[q_rows] = ret.first_positive_rank
         top1[q_rows] = d_rows[ret.top_indices[:, 0]]
         top1_sim[q_rows] = ret.top_similarities[:, 0]
+    labels = None if query_groups is None else np.array([group_key(g) for g in np.asarray(query_groups).tolist()])
     return _summarise(ranks=ranks, top1=top1, top1_sim=top1_sim, qpos=qpos, dpos=dpos, recall_ns=recall_ns,
-                      no_positive=no_positive, f1=f1, query_index=query_index)
+                      no_positive=no_positive, f1=f1, query_index=query_index, sequence=labels)
 
 
 def _summarise(*, ranks: np.ndarray, top1: np.ndarray, top1_sim: np.ndarray, qpos: np.ndarray, dpos: np.ndarray,
                recall_ns: Sequence[int], no_positive: NoPositivePolicy, f1: F1Definition,
-               query_index: np.ndarray | None) -> DirectionResult:
+               query_index: np.ndarray | None, sequence: np.ndarray | None = None) -> DirectionResult:
     """Metrics, PR curve and records from the per-query retrieval results."""
     n_q = len(ranks)
     has = ranks > 0
@@ -526,13 +531,14 @@ def _summarise(*, ranks: np.ndarray, top1: np.ndarray, top1_sim: np.ndarray, qpo
     records = QueryRecords(
         query_index=np.arange(n_q) if query_index is None else np.asarray(query_index, dtype=np.int64),
         first_positive_rank=ranks, top1_index=top1, top1_similarity=top1_sim, top1_distance=top1_dist,
-        has_positive=has,
+        has_positive=has, sequence=sequence,
     )
     return DirectionResult(metrics=metrics, records=records, pr=curve)
 
 
 def _pooled(parts: Sequence[tuple[np.ndarray, np.ndarray, DirectionResult]], *, qpos: np.ndarray, dpos: np.ndarray,
-            recall_ns: Sequence[int], no_positive: NoPositivePolicy, f1: F1Definition) -> DirectionResult:
+            recall_ns: Sequence[int], no_positive: NoPositivePolicy, f1: F1Definition,
+            sequence: np.ndarray) -> DirectionResult:
     """One direction over the union of per-group results (query rows, database rows, result)."""
     n_q = len(qpos)
     ranks = np.zeros(n_q, dtype=np.int64)
@@ -543,7 +549,7 @@ def _pooled(parts: Sequence[tuple[np.ndarray, np.ndarray, DirectionResult]], *, 
         top1[q_rows] = d_rows[res.records.top1_index]
         top1_sim[q_rows] = res.records.top1_similarity
     return _summarise(ranks=ranks, top1=top1, top1_sim=top1_sim, qpos=qpos, dpos=dpos, recall_ns=recall_ns,
-                      no_positive=no_positive, f1=f1, query_index=None)
+                      no_positive=no_positive, f1=f1, query_index=None, sequence=sequence)
 
 
 def _group_rows(*, n_q: int, n_db: int, query_groups: np.ndarray | None, database_groups: np.ndarray | None
@@ -631,8 +637,11 @@ def evaluate_split(
                                         point_descriptors=pc_d[pc], point_positions=pc_p[pc], **common)
                  for g, (im, pc) in zip(names, groups, strict=True)}
     pool = dict(recall_ns=recall_ns, no_positive=no_positive, f1=f1)
+    keys = {g: group_key(g) for g in names}
+    img_seq = np.array([keys[g] for g in np.asarray(image_groups).tolist()])
+    pc_seq = np.array([keys[g] for g in np.asarray(point_groups).tolist()])
     i2p = _pooled([(im, pc, res.image_to_points) for (im, pc), res in zip(groups, per_group.values(), strict=True)],
-                  qpos=img_p, dpos=pc_p, **pool)
+                  qpos=img_p, dpos=pc_p, sequence=img_seq, **pool)
     p2i = _pooled([(pc, im, res.points_to_image) for (im, pc), res in zip(groups, per_group.values(), strict=True)],
-                  qpos=pc_p, dpos=img_p, **pool)
+                  qpos=pc_p, dpos=img_p, sequence=pc_seq, **pool)
     return EvalResult(image_to_points=i2p, points_to_image=p2i, per_group=per_group)

@@ -330,6 +330,11 @@ def test_groups_match_each_query_only_within_its_sequence():
     # the pooled records are the union of the per-sequence ones (database indices mapped back)
     alone = res.per_group["highway"].image_to_points.records
     assert np.array_equal(res.image_to_points.records.top1_index[8:], alone.top1_index + 8)
+    # each pooled record names its sequence (the report's per-sequence intervals select by it)
+    rows = res.image_to_points.records.to_csv().splitlines()
+    assert rows[0].endswith(",sequence") and rows[1].endswith(",urban") and rows[9].endswith(",highway")
+    assert list(res.points_to_image.records.sequence) == ["urban"] * 8 + ["highway"] * 8
+    assert "sequence" not in alone.to_csv().splitlines()[0]  # one group: no column
     with pytest.raises(ValueError, match="group"):
         ev.evaluate_split(image_descriptors=img, image_positions=pos, point_descriptors=pc, point_positions=pos,
                           image_groups=groups, point_groups=np.array(["urban"] * 16))
