@@ -22,6 +22,7 @@ from orchestrator import queue as q
 from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator import workers as w
+from orchestrator.config import HASH_PATTERN
 from orchestrator.storage import default_journal_path, open_storage
 from orchestrator.study import PlanEntry, RunRecord, Study, make_plan
 
@@ -107,6 +108,30 @@ def close_ghost_launches(study: Study, *, grace_s: float = w.GRACE_S) -> list[st
     return closed
 
 
+def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> list[str]:
+    """The clean-up a worker killed right after its run ended FINISHED did not do: training runs left
+    RUNNING beside a FINISHED run of the same config hash (dead attempts of it) are closed and
+    soft-deleted, and a FINISHED run without the active-time metric gets the time its run folder
+    saved. Nothing is left to run for these configs, so no worker would do it. Returns the hashes tidied."""
+    runs = [r for r in tracking.find_runs(experiment=study.name)
+            if T.ROW in r.tags and r.tags.get(T.KIND, T.TRAIN_KIND) == T.TRAIN_KIND]
+    finished = {r.tags[T.CONFIG_HASH]: r for r in runs
+                if r.status == "FINISHED" and HASH_PATTERN.fullmatch(r.tags.get(T.CONFIG_HASH, ""))}  # a path below
+    tidied = []
+    for h, keep in finished.items():
+        dead = any(r.status == "RUNNING" and r.tags.get(T.CONFIG_HASH) == h for r in runs)
+        clock = checkpoints / study.name / h / q.ACTIVE_FILE
+        untimed = T.RUN_ACTIVE not in keep.metrics and clock.is_file()
+        if dead:
+            q._close_orphans(experiment=study.name, config_hash=h, keep=keep.run_id)
+        if untimed:
+            q._record_active_time(keep.run_id, clock=q.ActiveClock(clock))
+        if dead or untimed:
+            log.warning("run %s of %s finished but its worker was killed before tidying up: done now", h, study.name)
+            tidied.append(h)
+    return tidied
+
+
 def active_seconds(r: tracking.RunSummary) -> float | None:
     """A finished run's working time: the active-time metric (summed over its attempts, no downtime
     between a kill and the resume), else its wall time from start to end."""
@@ -135,6 +160,7 @@ def plan_study(study: Study, *, storage: str | None = None, queue_dir: Path | No
     gone (kill -9) is pending (it resumes from its checkpoint on the next `study run`). Ghost
     launches (their launcher was killed) are closed on the way."""
     close_ghost_launches(study)
+    close_dead_attempts(study)
     plan = make_plan(study, records=run_records(study))
     live = _live_hashes(study, storage=storage, queue_dir=queue_dir)
     if live is None:
@@ -178,6 +204,7 @@ def run_study(
     qs = open_storage(storage, study=study.name, queue_dir=queue_dir, **({"grace_s": grace_s} if grace_s else {}))
     queue = q.Queue(qs, study=study.name)
     close_ghost_launches(study, grace_s=qs.grace_s)
+    close_dead_attempts(study, checkpoints=checkpoints or w.CHECKPOINTS)
     done_before = finished_hashes(study)
     runs = study.unique_runs()
     todo = [r for r in runs if r.config_hash not in done_before]

@@ -334,3 +334,36 @@ def test_one_kill9_of_launcher_and_workers_leaves_no_ghost(tmp_path: Path, monke
     for r in children:
         if r.run_id in killed:
             assert 0 < r.metrics[T.RUN_ACTIVE] < r.end_s - r.start_s - (t_restart - t_kill)
+
+
+def test_a_kill_right_after_a_run_finished_leaves_no_ghost_beside_it(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """What a SIGKILL leaves when it lands after a run ended FINISHED but before its worker closed
+    the dead attempt of the same config (made by an earlier kill before the first checkpoint) and
+    logged its working time: the next `study run` closes the attempt and logs the saved time,
+    though nothing is left to run (no worker starts)."""
+    from orchestrator.launch import run_study
+    from orchestrator.study import load_study
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "studies" / f"{QUICK}.yaml").write_text(
+        f"name: {QUICK}\nbase: {{preset: tiny}}\nseeds: [0]\nbaseline: a\nrows:\n  a: {{loss.euc_weight: 0}}\n")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", _uri(tmp_path))
+    study = load_study(QUICK)
+    (run,) = study.unique_runs()
+    tags = {T.CONFIG_HASH: run.config_hash, T.ROW: run.row, T.SEED: str(run.seed), T.STUDY: QUICK,
+            T.KIND: T.TRAIN_KIND}
+    dead = tracking.start_run(experiment=QUICK, run_name="a seed=0", tags=tags).run_id  # killed before a checkpoint
+    retry = tracking.start_run(experiment=QUICK, run_name="a seed=0", tags=tags)
+    retry.terminate(status="FINISHED")  # ... and its retry killed right after this
+    clock = tmp_path / "mlruns" / "checkpoints" / QUICK / run.config_hash / "active_s"
+    clock.parent.mkdir(parents=True)
+    clock.write_text("12.500")  # the worker's last heartbeat saved the working time
+
+    assert run_study(study, workers=1, devices="cpu", log_report=False).executed == 0
+    children = [r for r in tracking.find_runs(experiment=QUICK) if T.ROW in r.tags]
+    assert [(r.run_id, r.status) for r in children] == [(retry.run_id, "FINISHED")]
+    assert children[0].metrics[T.RUN_ACTIVE] == pytest.approx(12.5, abs=0.1)
+    gone = tracking.client().get_run(dead)
+    assert (gone.info.lifecycle_stage, gone.info.status) == ("deleted", "FAILED")
