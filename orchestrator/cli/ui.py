@@ -68,6 +68,9 @@ def dashboard_storage(*, storage: str | None, study: str | None, queue_dir: Path
 def check_port_free(port: int, *, option: str) -> None:
     """UserError unless `port` can be bound on 127.0.0.1 now (what the server would do seconds later)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        # As the servers bind (uvicorn sets it too): a port left in TIME_WAIT by a stopped server is
+        # free, one that something listens on is not.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind((HOST, port))
         except OSError as err:

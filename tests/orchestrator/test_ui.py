@@ -150,5 +150,6 @@ def test_cli_ui_stops_its_servers_on_sigterm_and_sighup(project: Path, sig: sign
     for p in (port + 1,) if remote else (port, port + 1):  # children gone: nothing answers, the ports are free
         with pytest.raises(OSError):
             socket.create_connection(("127.0.0.1", p), timeout=2).close()
-        with socket.socket() as s:
+        with socket.socket() as s:  # as a server binds it (SO_REUSEADDR: TIME_WAIT left by our requests is fine)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind(("127.0.0.1", p))
