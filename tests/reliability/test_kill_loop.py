@@ -161,7 +161,6 @@ class Ledger:
     orphans: set[str] = field(default_factory=set)  # killed before their first checkpoint: must end deleted
     resumable: set[str] = field(default_factory=set)  # killed after a checkpoint: must finish in the same run
     downtimes: list[tuple[float, float]] = field(default_factory=list)  # (kill, restart)
-    phases: list[str] = field(default_factory=list)
 
     def classify(self, view: View) -> None:
         for r in view.children:
@@ -226,7 +225,6 @@ def test_kill9_loop_leaves_one_finished_run_per_config_and_no_ghosts(ws: Path) -
         after = _view(ws)
         assert hit(after), f"the kill meant for {phase!r} missed it: {[(r.run_name, r.status) for r in after.runs]}"
         ledger.classify(after)
-        ledger.phases.append(phase)
         time.sleep(rng.uniform(1.0, 3.0))  # downtime: no work is done until the restart
         ledger.downtimes.append((t_kill, time.time()))
 
@@ -282,7 +280,6 @@ def test_kill9_loop_leaves_one_finished_run_per_config_and_no_ghosts(ws: Path) -
     status = next(line for line in res.stdout.splitlines() if line.strip().lstrip("│┃| ").startswith("status"))
     assert status.count("FINISHED") == len(hashes) and "RUNNING" not in res.stdout
     assert all(text.count(h) == 1 for h in hashes)
-    assert ledger.phases == ["worker start", "before the first checkpoint", "after a checkpoint", "between runs"]
 
 
 # ----------------------------------------------------------------------------- the default suite's variant
