@@ -26,6 +26,7 @@ SYNTH_SEQUENCES = 10  # 6 train, 2 val, 2 test
 SYNTH_FRAMES = 130  # per training sequence
 SYNTH_EVAL_FRAMES = 320  # per val / test sequence: ~159 queries each
 SYNTH_EVAL_SEQUENCES = 2
+SYNTH_TRAIN_SPACING = 4.5  # metres between training frames: 2.4x the distinct places of the default 1.9 m
 SYNTH_SEED = 0
 
 
@@ -48,6 +49,7 @@ def demo(
         log.info("generating the synthetic dataset in %s (once)", data)
         synthesize(out=data, preset=SYNTH_PRESET, sequences=SYNTH_SEQUENCES, frames=SYNTH_FRAMES, seed=SYNTH_SEED,
                    eval_frames=SYNTH_EVAL_FRAMES, eval_sequences=SYNTH_EVAL_SEQUENCES,
+                   train_spacing=SYNTH_TRAIN_SPACING,
                    overwrite=(data / "raw").exists())
     if workers is None and q.parse_devices(devices, workers=None) == ["cpu"]:
         # On CPU, two single-threaded runs side by side use 2 cores better than one run with 2 threads
