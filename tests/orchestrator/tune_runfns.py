@@ -25,6 +25,7 @@ from orchestrator.runner import RunOutcome
 from orchestrator.util import atomic_write
 
 LOGGED = "val/recall@1"
+QUERIES = 200  # the fake validation split's size
 
 
 def quality(cfg: RunConfig) -> float:
@@ -72,8 +73,8 @@ def quick_run(
             if log:
                 with log.open("a") as f:
                     f.write(f"epoch {run_dir.parent.name} {run_dir.name} {epoch} {os.getpid()}\n")
-            if epoch_callback:
-                epoch_callback(epoch, {"val/recall@1": value})
+            if epoch_callback:  # val/queries: the unit of the pruner's noise floor, as execute_run reports it
+                epoch_callback(epoch, {"val/recall@1": value, "val/queries": QUERIES})
     except StopRun as stop:
         tracker.set_tags({tracking.STOP_REASON_TAG: stop.reason})
         tracker.terminate(status=stop.status)
