@@ -313,6 +313,8 @@ def test_compare_view_lists_the_child_runs(store: Store, server: str, browser) -
     _close_assistant(page)
     for child in store.children:
         page.get_by_text(child.name, exact=True).first.wait_for()
+    # the parallel-coordinates plot draws its axes (SVG text) after the table: wait for one
+    page.locator("svg").get_by_text(tracking.mlflow_key("val/recall@1"), exact=True).first.wait_for()
     page.screenshot(path=str(_shots(store) / "compare.png"))
     _docs_img(page.locator("main").first, "mlflow-compare.png")
     page.close()
