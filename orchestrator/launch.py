@@ -132,16 +132,6 @@ def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> l
     return tidied
 
 
-def active_seconds(r: tracking.RunSummary) -> float | None:
-    """A finished run's working time: the active-time metric (summed over its attempts, no downtime
-    between a kill and the resume), else its wall time from start to end."""
-    if r.status != "FINISHED":
-        return None
-    if T.RUN_ACTIVE in r.metrics:
-        return float(r.metrics[T.RUN_ACTIVE])
-    return r.end_s - r.start_s if r.end_s and r.start_s else None
-
-
 def run_records(study: Study) -> list[RunRecord]:
     """The tracking store's child runs of the study (oldest first) as RunRecords."""
     out = []
@@ -149,7 +139,7 @@ def run_records(study: Study) -> list[RunRecord]:
         h = r.tags.get(T.CONFIG_HASH)
         if not h or r.tags.get(T.KIND) == T.LAUNCH_KIND:
             continue
-        duration = active_seconds(r)
+        duration = r.active_seconds
         out.append(RunRecord(run_id=r.run_id, config_hash=h, status=r.status, duration_s=duration,
                              metrics=r.metrics, tags=r.tags))
     return out

@@ -377,6 +377,16 @@ class RunSummary:
     start_s: float | None  # epoch seconds
     end_s: float | None
 
+    @property
+    def active_seconds(self) -> float | None:
+        """A finished run's working time: the active-time metric (summed over its attempts, no downtime
+        between a kill and the resume), else its wall time from start to end; None unless FINISHED."""
+        if self.status != "FINISHED":
+            return None
+        if T.RUN_ACTIVE in self.metrics:
+            return float(self.metrics[T.RUN_ACTIVE])
+        return self.end_s - self.start_s if self.end_s and self.start_s else None
+
 
 def find_runs(
     *, experiment: str, tags: Mapping[str, str] | None = None, uri: str | None = None

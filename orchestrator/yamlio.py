@@ -41,9 +41,12 @@ def _mapping_without_duplicates(loader: StrictSafeLoader, node: yaml.MappingNode
 StrictSafeLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping_without_duplicates)
 
 
-def _where(err: yaml.YAMLError) -> str:
+def _message(err: yaml.YAMLError, *, source: str) -> str:
+    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
     mark = getattr(err, "problem_mark", None)
-    return f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    if mark is None:
+        return f"{source}: not valid YAML ({problem})"
+    return f"{source}: line {mark.line + 1} not valid YAML ({problem}, column {mark.column + 1})"
 
 
 def loads_yaml(text: str, *, source: str) -> Any:
@@ -51,8 +54,7 @@ def loads_yaml(text: str, *, source: str) -> Any:
     try:
         return yaml.load(text, Loader=StrictSafeLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as err:
-        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-        raise ConfigError(f"{source}: {_where(err)}{problem}") from None
+        raise ConfigError(_message(err, source=source)) from None
 
 
 def load_yaml(path: Path) -> Any:

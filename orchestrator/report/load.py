@@ -57,9 +57,8 @@ def load_results(study: Study, *, cache: Path | None = None) -> list[RunResult]:
                 queries = outcomes_from_csv(path.read_text())
             except Exception as err:  # an older run without per-query outcomes: point values only
                 log.debug("no %s for run %s: %s", name, rec.run_id, err)
-            duration = rec.end_s - rec.start_s if rec.end_s and rec.start_s else None
             out.append(RunResult(row=run.row, seed=run.seed, config_hash=h, run_id=rec.run_id, metrics=rec.metrics,
-                                 duration_s=duration, queries=queries, no_positive=run.config.eval.no_positive,
+                                 duration_s=rec.active_seconds, queries=queries, no_positive=run.config.eval.no_positive,
                                  tags=rec.tags, params=rec.params))
     return out
 

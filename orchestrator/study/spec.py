@@ -191,20 +191,11 @@ def read_raw(path: Path) -> dict[str, Any]:
 
 
 def _load_yaml_text(path: Path) -> Any:
-    import yaml
+    # The project's one strict reader: UTF-8, the safe loader, and a key written twice is an error
+    # naming its line (a plain safe_load keeps the last value silently).
+    from orchestrator.yamlio import load_yaml
 
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}: {err.reason})") from None
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}:{where} not valid YAML ({getattr(err, 'problem', err)})") from None
+    return load_yaml(path)
 
 
 def validate_spec(raw: Mapping[str, Any], *, source: str) -> StudySpec:

@@ -14,7 +14,7 @@ attr of the Optuna study, a resumed session reopens it); a child run per trial a
 tagged with the trial number, its parameters and final state, its status matching
 (COMPLETE -> FINISHED, PRUNED -> KILLED, FAIL -> FAILED). The best trial is tagged on the parent.
 
-Resume and dead workers. `i2ploc tune NAME` again continues the same Optuna study: finished trials
+Resume and dead workers. `i2ploc tune run NAME` again continues the same Optuna study: finished trials
 are kept and count towards the budget. A RUNNING trial whose worker is gone (orchestrator.workers'
 stale sweep, shared with the study queue) is failed with outcome `released` and a copy with the
 same parameters and the same trial key is enqueued; the copy resumes from the dead trial's

@@ -36,13 +36,13 @@ def best_params(study: Study, *, row: str | None = None, storage: str | None = N
     journal = default_journal_path(study.name, root=queue_dir, purpose="tune")
     if storage is None and not journal.exists():
         # reading must not create the journal file
-        raise UserError(f"no tuning storage {journal}: run `i2ploc tune {study.name}` first (or pass --storage)")
+        raise UserError(f"no tuning storage {journal}: run `i2ploc tune run {study.name}` first (or pass --storage)")
     qs = open_storage(storage, study=study.name, queue_dir=queue_dir, purpose="tune")
     for target in targets(study, row=row):
         try:
             ostudy = optuna.load_study(study_name=target.name, storage=qs.storage)
         except KeyError:
-            raise UserError(f"{target.name!r} not in {qs.url}: run `i2ploc tune {study.name}` first") from None
+            raise UserError(f"{target.name!r} not in {qs.url}: run `i2ploc tune run {study.name}` first") from None
         trials = ostudy.get_trials(deepcopy=False)
         best = best_trial(trials, direction=target.spec.direction)
         if best is None:
