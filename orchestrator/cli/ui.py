@@ -181,6 +181,7 @@ def ui(
 ) -> None:
     """Start the MLflow UI and optuna-dashboard on 127.0.0.1; Ctrl-C (or SIGTERM / SIGHUP) stops both."""
     from orchestrator.storage import DEFAULT_QUEUE_DIR
+    from orchestrator.tracking import ML_VIEW
 
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     for sig in (signal.SIGTERM, signal.SIGHUP):
@@ -189,6 +190,9 @@ def ui(
         with serve(port=port, storage=storage, study=study) as s:
             if s.mlflow_url:
                 stdout_console.print(f"MLflow UI:        {s.mlflow_url}   (store {s.tracking_uri})", highlight=False)
+                # MLflow 3.18 opens experiments in its GenAI view unless the URL (or the browser's
+                # remembered switch) asks for the model-training one.
+                stdout_console.print(f"  training view:  {s.mlflow_url}/#/experiments?{ML_VIEW}", highlight=False)
             else:
                 stdout_console.print(f"MLflow UI:        {s.tracking_uri}   (MLFLOW_TRACKING_URI: already a server)",
                                      highlight=False)
