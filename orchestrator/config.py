@@ -43,6 +43,11 @@ class DataConfig(Strict):
     # unless this says how to fit them: stretch (resize both axes), pad (fit inside, pad with the
     # normalisation mean, i.e. zeros after normalising), crop (fill, cut the centre).
     resize: Literal["error", "stretch", "pad", "crop"] = "error"
+    # A training pair whose image does not decode or whose submap has no finite point: fail the run
+    # naming the file, or skip it (replaced by the next readable pair of the split, so batches keep
+    # their size; each file is logged once and the count is the metric train/skipped_samples).
+    # Evaluation splits always fail: a skipped query would change what the numbers mean.
+    on_bad_sample: Literal["fail", "skip"] = "fail"
 
 
 class TrainConfig(Strict):

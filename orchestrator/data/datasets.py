@@ -1,8 +1,9 @@
 """torch Datasets over a prepared dataset (the format itself: `orchestrator.data.format`).
 
 Items are dicts of tensors, so the default collate works:
-- train: {"image", "neighborhoods", "centers", "position", "index"}: every frame of the train
-  sequences, its image with its own submap.
+- train: {"image", "neighborhoods", "centers", "position", "index", "skipped"}: every frame of the
+  train sequences, its image with its own submap ("skipped": 1 when a bad pair was replaced,
+  data.on_bad_sample=skip).
 - eval queries: {"image", "position", "index"}; eval database: {"neighborhoods", "centers",
   "position", "index"}: the val / test sequences' frames by role.
 
@@ -45,6 +46,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -203,8 +205,11 @@ class TrainPairs(Dataset):
         seed: int,
         color_jitter: float,
         augment_yaw: bool,
+        on_bad_sample: Literal["fail", "skip"] = "fail",
     ) -> None:
         self.records = tuple(records)
+        self.on_bad_sample = on_bad_sample
+        self._bad: set[int] = set()  # indices found unreadable (per loader process)
         self.images = images
         self.submaps = submaps
         self.seed = seed
@@ -221,6 +226,21 @@ class TrainPairs(Dataset):
         return len(self.records)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
+        if self.on_bad_sample == "fail":
+            return self._pair(index) | {"skipped": 0}
+        # skip: the next readable pair in index order stands in (deterministic, batch size kept)
+        for step in range(len(self.records)):
+            i = (index + step) % len(self.records)
+            if i in self._bad:
+                continue
+            try:
+                return self._pair(i) | {"skipped": int(step > 0)}
+            except DataError as err:
+                self._bad.add(i)
+                log.warning("skipping a bad training sample (data.on_bad_sample=skip): %s", err)
+        raise DataError(f"no readable training pair left among {len(self.records)} (data.on_bad_sample=skip)")
+
+    def _pair(self, index: int) -> dict[str, torch.Tensor | int]:
         rec = self.records[index]
         rng = _torch_rng()
         pool_index = int(rng.integers(TRAIN_SUBSAMPLE_POOL))
@@ -388,7 +408,8 @@ def build_datasets(*, data: DataConfig, model: ModelConfig, seed: int) -> Datase
         raise DataError(f"{dataset.root / 'dataset.yaml'}: the train sequences ({', '.join(splits['train'])}) "
                         f"have no query frame for data.train_frames=queries")
     train = TrainPairs(records=train_records, images=images, submaps=submaps, seed=seed,
-                       color_jitter=data.color_jitter, augment_yaw=data.augment_yaw)
+                       color_jitter=data.color_jitter, augment_yaw=data.augment_yaw,
+                       on_bad_sample=data.on_bad_sample)
     evals = {
         split: _eval_split(dataset=dataset, name=split, sequences=splits[split], images=images, submaps=submaps,
                            seed=seed)

@@ -240,7 +240,7 @@ def _train_epoch(
                      workers=cfg.data.workers, drop_last=True)
     task = progress.add_task(f"epoch {epoch}", total=n_batches, info="")
     sums = dict.fromkeys(loss_terms, 0.0)
-    seen = 0
+    seen = skipped = 0
     t_log = t_start = time.monotonic()
     samples_since = 0
     optimizer.zero_grad(set_to_none=True)
@@ -264,6 +264,8 @@ def _train_epoch(
                                    f"(micro-batch {i}): {values}")
         (total / tc.grad_accum).backward()
         bs = batch["image"].shape[0]
+        if "skipped" in batch:  # bad pairs replaced under data.on_bad_sample=skip
+            skipped += int(batch["skipped"].sum())
         for k in loss_terms:
             sums[k] += float(terms[k].detach()) * bs
         seen += bs
@@ -288,5 +290,10 @@ def _train_epoch(
         if last_in_epoch:
             break
     progress.remove_task(task)
-    tracker.log_metrics({"train/epoch_loss": sums["total"] / max(seen, 1)}, step=step)
+    epoch_metrics = {"train/epoch_loss": sums["total"] / max(seen, 1)}
+    if cfg.data.on_bad_sample == "skip":
+        epoch_metrics["train/skipped_samples"] = float(skipped)
+        if skipped:
+            log.warning("epoch %d: %d bad training sample(s) skipped (data.on_bad_sample=skip)", epoch, skipped)
+    tracker.log_metrics(epoch_metrics, step=step)
     return step

@@ -180,3 +180,26 @@ def test_train_threads_pins_the_count_and_every_run_records_its_numerics(world: 
     unset = _cfg(world, **{"train.epochs": 1, "eval.diagnostics": False})
     assert config_hash(cfg) != config_hash(unset)
     assert config_hash(unset) == config_hash(_cfg(world, **{"train.epochs": 1, "eval.diagnostics": False}))
+
+
+def test_skip_bad_samples_trains_on_and_counts_them(world: Path, tmp_path: Path):
+    import shutil
+
+    import yaml
+
+    data = tmp_path / "data"
+    shutil.copytree(world, data)
+    meta = yaml.safe_load((data / "dataset.yaml").read_text())
+    train_seq = next(n for n, s in meta["sequences"].items() if s["split"] == "train")
+    png = sorted((data / train_seq).rglob("*.png"))[5]
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + b"not a png" * 10)  # undecodable, found only mid-epoch
+    frames = meta["sequences"][train_seq]["frames"]
+    cfg = _cfg(data, **{"train.epochs": 1, "train.batch_size": 2, "data.on_bad_sample": "skip",
+                        "eval.diagnostics": False})
+    assert frames % 2 == 0  # no partial batch is dropped: the bad pair is met exactly once per epoch
+    out = execute_run(cfg, run_dir=tmp_path / "run", experiment="test-train", run_name="skip")
+    assert out.status == "FINISHED", out.error
+    assert tracking.metric_history(out.run_id, "train/skipped_samples")[-1][1] == 1.0
+    failing = execute_run(_cfg(data, **{"train.epochs": 1, "train.batch_size": 2, "eval.diagnostics": False}),
+                          run_dir=tmp_path / "run-fail", experiment="test-train", run_name="fail")
+    assert failing.status == "FAILED" and png.name in (failing.error or "")

@@ -453,3 +453,39 @@ def test_the_format_module_does_not_import_torch() -> None:
     code = "import sys, orchestrator.data.format, orchestrator.data.prepare; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# --------------------------------------------------------------------------- bad samples mid-epoch
+
+
+def _break_train_pair(root: Path) -> tuple[Path, Path]:
+    """An undecodable PNG (s0 frame 1) and an all-NaN submap (s0 frame 3), found only when read."""
+    png = root / "s0" / "images" / f"{1:010d}.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + b"not a png" * 10)
+    bin_ = root / "s0" / "submaps" / f"{3:010d}.bin"
+    np.full((300, 4), np.nan, dtype=np.float32).tofile(bin_)
+    return png, bin_
+
+
+def test_bad_training_sample_fails_naming_the_file_by_default(dataset_dir: Path) -> None:
+    png, bin_ = _break_train_pair(dataset_dir)
+    train = build_datasets(data=_data(dataset_dir, cache=False), model=MODEL, seed=0).train
+    assert train[0]["skipped"] == 0
+    with pytest.raises(DataError, match=str(png)):
+        train[1]
+    with pytest.raises(DataError, match=f"{bin_}: no finite point"):
+        train[3]
+
+
+def test_skip_replaces_bad_pairs_by_the_next_readable_one(dataset_dir: Path) -> None:
+    _break_train_pair(dataset_dir)
+    train = build_datasets(data=_data(dataset_dir, cache=False, on_bad_sample="skip"), model=MODEL, seed=0).train
+    torch.manual_seed(0)
+    item = train[1]
+    assert item["skipped"] == 1 and item["index"] == 2  # frame 1 is bad: frame 2 stands in
+    assert train[3]["skipped"] == 1 and train[3]["index"] == 4
+    assert train[2]["skipped"] == 0 and train[2]["index"] == 2
+    # over a whole epoch through a loader: the batch keeps its size, and the two bad pairs are counted
+    batches = list(DataLoader(train, batch_size=4, shuffle=False))
+    assert sum(int(b["skipped"].sum()) for b in batches) == 2
+    assert sum(len(b["index"]) for b in batches) == len(train)
