@@ -161,7 +161,7 @@ def prepare_kitti_cmd(
 
 @app.command("check")
 def check(
-    directory: Annotated[Path, typer.Argument(help="A prepared dataset folder.")],
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="A prepared dataset folder.")],
 ) -> None:
     """List every problem of a prepared dataset (missing/unreadable files, wrong sizes, bad rows); exit 2 if any."""
     from orchestrator.data.check import check_dataset
@@ -177,7 +177,7 @@ def check(
 
 @app.command("inspect")
 def inspect(
-    directory: Annotated[Path, typer.Argument(help="A prepared dataset folder.")],
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="A prepared dataset folder.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("preview.png"),
     sequence: Annotated[str | None, typer.Option("--sequence", help="Sequence (default: the first val/test one).")] = None,
     frame: Annotated[int | None, typer.Option("--frame", help="Frame (default: the sequence's first query).")] = None,

@@ -52,7 +52,7 @@ def metric_column(metric: str) -> str:
 
 
 def report(
-    name: Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")],
+    name: Annotated[str, typer.Argument(metavar="NAME", help="Study name (studies/NAME.yaml) or path to a study file.")],
     metric: Annotated[list[str] | None, typer.Option(
         "--metric", "-m", help="Metric column (repeatable), e.g. test/recall@1 or val/max_f1 "
                                "(default: test/recall@1, @5, @20 and test/max_f1).")] = None,

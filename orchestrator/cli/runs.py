@@ -150,7 +150,7 @@ def _split_rows(values: Sequence[str] | None) -> list[str] | None:
 
 @app.command("compare")
 def compare(
-    name: Annotated[str, typer.Argument(help="Study name (= MLflow experiment).")],
+    name: Annotated[str, typer.Argument(metavar="NAME", help="Study name (= MLflow experiment).")],
     rows: Annotated[
         list[str] | None, typer.Option("--rows", "-r", help="Rows to compare (repeatable or comma-separated); default all.")
     ] = None,

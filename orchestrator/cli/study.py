@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 app = group(help="Ablation studies: list, show, plan, run and join (work) from study files.")
 
-NameArg = Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")]
+NameArg = Annotated[str, typer.Argument(metavar="NAME", help="Study name (studies/NAME.yaml) or path to a study file.")]
 WorkersOpt = Annotated[int | None, typer.Option("--workers", "-w", min=1,
                                                 help="Worker processes (default: one per device).")]
 StorageOpt = Annotated[str | None, typer.Option(

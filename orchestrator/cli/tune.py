@@ -40,7 +40,7 @@ StorageOpt = Annotated[str | None, typer.Option("--storage", help="Optuna storag
 
 @app.command("run")
 def run(
-    name: Annotated[str, typer.Argument(help="Study name (studies/NAME.yaml) or path to a study file.")],
+    name: Annotated[str, typer.Argument(metavar="NAME", help="Study name (studies/NAME.yaml) or path to a study file.")],
     n_trials: Annotated[int | None, typer.Option("--n-trials", min=1, help="Trials per tuned row.")] = None,
     timeout: Annotated[float | None, typer.Option("--timeout", min=1, help="Seconds per tuned row.")] = None,
     workers: Annotated[int, typer.Option("--workers", "-w", min=1, help="Local worker processes.")] = 1,
@@ -88,7 +88,7 @@ def run(
 
 @app.command("best")
 def best(
-    name: Annotated[str, typer.Argument(help="Study name or path.")],
+    name: Annotated[str, typer.Argument(metavar="NAME", help="Study name or path.")],
     write_row: Annotated[str | None, typer.Option("--write-row", help="Add the best parameters as this row.")] = None,
     row: Annotated[str | None, typer.Option("--row", help="The tuned row (needed when several are tuned).")] = None,
     storage: StorageOpt = None,
