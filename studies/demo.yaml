@@ -5,7 +5,7 @@ description: "Demo: saliency and relation losses on the tiny preset (synthetic d
 base:
   preset: tiny
   # the demo's world (written by `i2ploc demo` when absent; orchestrator/cli/demo.py sizes it):
-  # 6 short training worlds (768 pairs), validation and test 2 long worlds each (one urban, one
+  # 12 short training worlds (1,536 pairs), validation and test 2 long worlds each (one urban, one
   # highway; ~318 queries per split), so that data + 6 runs fit in 10 minutes on 2 CPU cores
   data: {path: data/demo, workers: 0}
   train: {epochs: 5}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Annotated
@@ -11,8 +12,10 @@ import typer
 from orchestrator.cli import report as report_cli
 from orchestrator.cli import study as study_cli
 from orchestrator.cli.common import DevicesOpt, QuietOpt, quiet_logging
+from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
 from orchestrator.uri import absolute, tracking_uri
+from orchestrator.util import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -22,12 +25,21 @@ DEMO_STUDY = "demo"
 # split (one urban, one highway; >= 300 queries per split, loops long enough that a random guess
 # rarely lands within 20 m).
 SYNTH_PRESET = "tiny"
-SYNTH_SEQUENCES = 10  # 6 train, 2 val, 2 test
+SYNTH_SEQUENCES = 16  # 12 train, 2 val, 2 test (6 training worlds memorised: test R@1 0.28 vs 0.45 with 12)
 SYNTH_FRAMES = 130  # per training sequence
 SYNTH_EVAL_FRAMES = 320  # per val / test sequence: ~159 queries each
 SYNTH_EVAL_SEQUENCES = 2
 SYNTH_TRAIN_SPACING = 4.5  # metres between training frames: 2.4x the distinct places of the default 1.9 m
 SYNTH_SEED = 0
+
+
+WORLD_STAMP = "demo-world.json"  # the parameters data/demo was generated with
+
+
+def _world_stamp() -> str:
+    return json.dumps({"preset": SYNTH_PRESET, "sequences": SYNTH_SEQUENCES, "frames": SYNTH_FRAMES,
+                       "eval_frames": SYNTH_EVAL_FRAMES, "eval_sequences": SYNTH_EVAL_SEQUENCES,
+                       "train_spacing": SYNTH_TRAIN_SPACING, "seed": SYNTH_SEED}, sort_keys=True)
 
 
 def demo(
@@ -43,6 +55,12 @@ def demo(
     quiet_logging(quiet)
     study = load_study(DEMO_STUDY)
     data = Path(study.runs[0].config.data.path)
+    world = _world_stamp()
+    stamp = data / WORLD_STAMP
+    if (data / "dataset.yaml").is_file() and (not stamp.is_file() or stamp.read_text() != world):
+        # A data/demo from another version of the demo world would be reused silently otherwise.
+        raise UserError(f"{data} holds another demo world than this version's ({stamp.name} differs); "
+                        f"move it aside or delete it, then run the demo again")
     if not (data / "dataset.yaml").is_file():
         from orchestrator.data.synth import synthesize
 
@@ -51,6 +69,7 @@ def demo(
                    eval_frames=SYNTH_EVAL_FRAMES, eval_sequences=SYNTH_EVAL_SEQUENCES,
                    train_spacing=SYNTH_TRAIN_SPACING,
                    overwrite=(data / "raw").exists())
+        atomic_write(stamp, world)
     if workers is None and q.parse_devices(devices, workers=None) == ["cpu"]:
         # On CPU, two single-threaded runs side by side use 2 cores better than one run with 2 threads
         # (data loading runs in the training process: data.workers is 0 in the demo).
