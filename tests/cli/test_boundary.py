@@ -136,3 +136,15 @@ def test_cli_choices_match_the_library() -> None:
     from orchestrator import report as rp
 
     assert {f.value for f in ReportFormat} == set(rp.FORMATS)
+
+
+def test_demo_refuses_a_data_demo_of_another_demo_world(project: Path) -> None:
+    # A data/demo left by an earlier version of the demo (no stamp, or another one) is not reused.
+    demo = project / "data" / "demo"
+    demo.mkdir(parents=True)
+    (demo / "dataset.yaml").write_text("format: i2ploc-prepared/1\n")
+    before = sorted(p.name for p in demo.iterdir())
+    assert_one_error_line(run_i2ploc("demo", cwd=project), code=2, needle="holds another demo world")
+    (demo / "demo-world.json").write_text('{"sequences": 10}')
+    assert_one_error_line(run_i2ploc("demo", cwd=project), code=2, needle="demo-world.json differs")
+    assert sorted(p.name for p in demo.iterdir()) == before + ["demo-world.json"]  # nothing deleted or written
