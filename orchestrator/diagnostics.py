@@ -190,15 +190,12 @@ def write_run_diagnostics(
 
     # The protocol's own functions (orchestrator.evaluate): same ranking, ties and PR definition as the metrics.
     if evaluated is None:
-        positives = evaluate.positive_sets(query_positions=qp, database_positions=dp, radius=positive_radius)
-        top1 = evaluate.retrieve(queries=qd, database=dd, positives=positives, k=1)
-        ranks = top1.first_positive_rank
-        curve = evaluate.pr_curve(top1_similarity=top1.top_similarities[:, 0], top1_is_positive=ranks == 1,
-                                  has_positive=ranks > 0)
-    else:
-        ranks, curve = evaluated.records.first_positive_rank, evaluated.pr
-        if len(ranks) != len(qd):
-            raise ValueError(f"the evaluation has {len(ranks)} queries, the descriptors {len(qd)}")
+        evaluated = evaluate.evaluate_direction(query_descriptors=qd, query_positions=qp, database_descriptors=dd,
+                                                database_positions=dp, radius=positive_radius, recall_ns=(1,),
+                                                no_positive=no_positive)
+    ranks, curve = evaluated.records.first_positive_rank, evaluated.pr
+    if len(ranks) != len(qd):
+        raise ValueError(f"the evaluation has {len(ranks)} queries, the descriptors {len(qd)}")
     # the first-positive rank is exact at any depth, so the curve needs no deeper retrieval
     ns = np.arange(1, min(RECALL_CURVE_MAX_N, len(dd)) + 1)
     recall = evaluate.recall_at(first_positive_rank=ranks, ns=ns, no_positive=no_positive)
