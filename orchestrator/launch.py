@@ -123,9 +123,9 @@ def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> l
         clock = checkpoints / study.name / h / q.ACTIVE_FILE
         untimed = T.RUN_ACTIVE not in keep.metrics and clock.is_file()
         if dead:
-            q._close_orphans(experiment=study.name, config_hash=h, keep=keep.run_id)
+            q.close_orphans(experiment=study.name, config_hash=h, keep=keep.run_id)
         if untimed:
-            q._record_active_time(keep.run_id, clock=q.ActiveClock(clock))
+            q.record_active_time(keep.run_id, clock=q.ActiveClock(clock))
         if dead or untimed:
             log.warning("run %s of %s finished but its worker was killed before tidying up: done now", h, study.name)
             tidied.append(h)

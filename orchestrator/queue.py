@@ -326,8 +326,8 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
         emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                          status=FAILED, error=str(err)))
         return False
-    _record_active_time(outcome.run_id, clock=clock)
-    _close_orphans(experiment=spec.experiment, config_hash=job.config_hash, keep=outcome.run_id)
+    record_active_time(outcome.run_id, clock=clock)
+    close_orphans(experiment=spec.experiment, config_hash=job.config_hash, keep=outcome.run_id)
     ok = outcome.status == "FINISHED"
     # In a study nothing stops a run on purpose, so KILLED means interrupted: run it again later.
     status = INTERRUPTED if outcome.status == "KILLED" else outcome.status
@@ -371,7 +371,7 @@ class ActiveClock:
             log.debug("could not save the active time to %s", self.path, exc_info=True)
 
 
-def _record_active_time(run_id: str, *, clock: ActiveClock) -> None:
+def record_active_time(run_id: str, *, clock: ActiveClock) -> None:
     """The run's working time as a metric (reports and ETAs read it instead of end - start)."""
     from orchestrator import tracking
 
@@ -384,7 +384,7 @@ def _record_active_time(run_id: str, *, clock: ActiveClock) -> None:
         log.warning("could not log %s for run %s", T.RUN_ACTIVE, run_id, exc_info=True)
 
 
-def _close_orphans(*, experiment: str, config_hash: str, keep: str) -> None:
+def close_orphans(*, experiment: str, config_hash: str, keep: str) -> None:
     """Runs of this config hash left RUNNING by a worker killed before its first checkpoint (the
     retry could not reopen them, so it made a new run): deleted (MLflow's soft delete, restorable),
     so that exactly one run per config hash stays visible. The queue runs a hash on one worker at
