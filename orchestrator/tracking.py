@@ -40,7 +40,7 @@ from mlflow.exceptions import MlflowException  # noqa: E402
 
 from orchestrator import tags as T  # noqa: E402
 from orchestrator.errors import UserError  # noqa: E402
-from orchestrator.uri import artifact_root, tracking_uri  # noqa: E402
+from orchestrator.uri import artifact_root, sqlite_path, tracking_uri  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,12 @@ def mlflow_key(key: str) -> str:
 def metric_key(stored: str) -> str:
     """Inverse of mlflow_key."""
     return stored.replace(_AT_STORED, _AT)
+
+
+def store_missing(uri: str | None = None) -> bool:
+    """A local SQLite store whose database file does not exist yet (opening it would create it)."""
+    db = sqlite_path(uri or tracking_uri())
+    return db is not None and not db.exists()
 
 
 def client(uri: str | None = None) -> MlflowClient:
@@ -399,8 +405,11 @@ def find_runs(
 ) -> list[RunSummary]:
     """Every run of the experiment whose tags equal `tags` (oldest first); [] when the experiment is absent.
 
-    Reading never creates the experiment, so `study plan` on a fresh store writes nothing.
+    Reading never creates the experiment, nor a local store that does not exist yet, so `study plan`
+    and `report` in a fresh project write nothing.
     """
+    if store_missing(uri):
+        return []
     c = client(uri)
     exp = c.get_experiment_by_name(experiment)
     if exp is None:

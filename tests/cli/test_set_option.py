@@ -91,3 +91,11 @@ def test_set_changes_the_planned_configs_on_top_of_each_row(proj: Path, prepared
 def test_report_with_a_set_of_no_runs_names_the_command_that_makes_them(proj: Path) -> None:
     res = run_i2ploc("report", "st", "--set", "loss.euc_weight=5", cwd=proj)
     assert_one_error_line(res, code=2, needle="run `i2ploc study run st --set loss.euc_weight=5`")
+
+
+def test_report_and_plan_in_a_project_without_a_store_create_none(proj: Path) -> None:
+    # Read commands must not write: opening the default SQLite store would create mlruns/mlflow.db.
+    res = run_i2ploc("report", "st", cwd=proj)
+    assert_one_error_line(res, code=2, needle="has no finished runs")
+    assert run_i2ploc("study", "plan", "st", cwd=proj).code == 0
+    assert not (proj / "mlruns").exists()
