@@ -243,21 +243,40 @@ def _finish(
     return PrepareReport(out=staging.out, sequences=summary, skipped=skipped)
 
 
-SKIPPED_SHOWN = 10  # the console names this many skipped frames; dataset.yaml lists them all
+SKIPPED_SHOWN = 3  # per reason, the console names the frames of this many sequences; dataset.yaml lists all
 
 
 def skipped_lines(skipped: Sequence[Mapping[str, Any]], *, limit: int = SKIPPED_SHOWN) -> list[str]:
-    """`SEQUENCE frame N: reason` for the first `limit` skips (a whole sequence: `SEQUENCE: reason`),
-    then one line counting the rest."""
-    lines = []
-    for item in skipped[:limit]:
-        where = str(item.get("sequence", "?"))
-        if item.get("frame") is not None:
-            where += f" frame {item['frame']}"
-        lines.append(f"{where}: {item.get('reason', 'no reason recorded')}")
-    if len(skipped) > limit:
-        lines.append(f"... and {len(skipped) - limit} more (all in dataset.yaml `skipped`)")
+    """One console line per skipped sequence (`SEQUENCE: reason`) and one per reason frames were
+    skipped for: `N frames: reason (SEQ frames 0-1, 7; SEQ2 frame 3 and K more sequences)`, the
+    frames of the first `limit` sequences named (a standing start without poses in every sequence
+    is one line, not one per frame)."""
+    lines, frames = [], {}
+    for item in skipped:
+        where, reason = str(item.get("sequence", "?")), str(item.get("reason", "no reason recorded"))
+        if item.get("frame") is None:
+            lines.append(f"{where}: {reason}")
+        else:
+            frames.setdefault(reason, {}).setdefault(where, []).append(int(item["frame"]))
+    for reason, per_seq in frames.items():
+        n = sum(len(f) for f in per_seq.values())
+        named = [f"{seq} frame{'s' if len(f) > 1 else ''} {_ranges(f)}" for seq, f in list(per_seq.items())[:limit]]
+        more = len(per_seq) - limit
+        tail = f" and {more} more sequence{'s' if more > 1 else ''}" if more > 0 else ""
+        lines.append(f"{n} frame{'s' if n > 1 else ''}: {reason} ({'; '.join(named)}{tail}; all in dataset.yaml "
+                     "`skipped`)")
     return lines
+
+
+def _ranges(frames: Sequence[int]) -> str:
+    """Sorted frame numbers as ranges: [0, 1, 2, 7] -> "0-2, 7"."""
+    out: list[str] = []
+    for f in sorted(set(frames)):
+        if out and f == int(out[-1].rsplit("-", 1)[-1]) + 1:
+            out[-1] = f"{out[-1].split('-')[0]}-{f}"
+        else:
+            out.append(str(f))
+    return ", ".join(out)
 
 
 @dataclass

@@ -16,15 +16,18 @@ from orchestrator.data.preview import positives
 SEQ = "2013_05_28_drive_0000_sync"
 
 
-def test_skipped_lines_name_frame_and_reason_then_count_the_rest() -> None:
-    skipped = [{"sequence": "s", "frame": i, "reason": "no scan"} for i in range(SKIPPED_SHOWN + 3)]
-    skipped.insert(0, {"sequence": "t", "reason": "no poses file (data_poses/t/poses.txt)"})
+def test_skipped_lines_one_per_sequence_and_one_per_frame_reason() -> None:
+    # The standing start of every sequence (frames 0-1 without a pose) is one line, not one per frame.
+    skipped = [{"sequence": "t", "reason": "no poses file (data_poses/t/poses.txt)"}]
+    skipped += [{"sequence": f"s{j}", "frame": f, "reason": "no pose"} for j in range(SKIPPED_SHOWN + 2) for f in (0, 1)]
+    skipped += [{"sequence": "s0", "frame": 7, "reason": "no scan"}, {"sequence": "s0", "frame": 9, "reason": "no pose"}]
     lines = skipped_lines(skipped)
-    assert len(lines) == SKIPPED_SHOWN + 1
     assert lines[0] == "t: no poses file (data_poses/t/poses.txt)"
-    assert lines[1] == "s frame 0: no scan" and lines[SKIPPED_SHOWN - 1] == f"s frame {SKIPPED_SHOWN - 2}: no scan"
-    assert lines[-1] == "... and 4 more (all in dataset.yaml `skipped`)"
-    assert skipped_lines(skipped[:2]) == ["t: no poses file (data_poses/t/poses.txt)", "s frame 0: no scan"]
+    named = "; ".join(["s0 frames 0-1, 9"] + [f"s{j} frames 0-1" for j in range(1, SKIPPED_SHOWN)])
+    assert lines[1] == f"{2 * (SKIPPED_SHOWN + 2) + 1} frames: no pose ({named} and 2 more sequences; all in " \
+                       "dataset.yaml `skipped`)"
+    assert lines[2] == "1 frame: no scan (s0 frame 7; all in dataset.yaml `skipped`)"
+    assert len(lines) == 3
     assert skipped_lines([]) == []
 
 
@@ -46,7 +49,7 @@ def test_prepare_console_names_the_skipped_frame(kitti360_sample: Path, tmp_path
                    "--perspective")
     captured = capsys.readouterr()
     assert code == 0, captured.err
-    assert f"skipped {SEQ} frame 0: no pose" in captured.out + captured.err
+    assert f"skipped 1 frame: no pose ({SEQ} frame 0;" in captured.out + captured.err
 
 
 def test_a_database_frame_is_not_its_own_positive() -> None:
