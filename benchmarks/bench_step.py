@@ -2,7 +2,7 @@
 
     git worktree add --detach /tmp/base <commit before the change>
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_step.py --base /tmp/base [--steps 7] [--profile]
-        [--precision bf16] [--compile] [--config tiny]
+        [--precision bf16] [--compile] [--config tiny] [--only baseline|"this tree"]
 
 bench-cpu (issue 15): panorama 128x256, ViT-S/16 (12 blocks, last 4 trainable), 4096 points ->
 512 FPS groups x 32, point transformer 12 x 384 x 3 heads, NetVLAD-Loupe K = 64 -> 256,
@@ -30,6 +30,7 @@ import argparse
 import importlib
 import os
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -154,6 +155,9 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--compile", action="store_true", help="torch.compile this tree's forward")
     parser.add_argument("--config", choices=tuple(CONFIGS), default="bench-cpu")
+    parser.add_argument("--only", choices=("baseline", "this tree"), default=None,
+                        help="build and time one variant alone in this process (no interleaving, no ratio): "
+                             "two runs show whether sharing a process changes either variant's speed")
     parser.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
                         help="wall: elapsed time; cpu: this process's CPU time (steadier on a shared machine, "
                              "with --threads 1)")
@@ -163,10 +167,13 @@ def main() -> None:
     overrides, batch, num_points = CONFIGS[args.config]
 
     base_precision = args.base_precision or args.precision
-    variants = [Variant("baseline", load_models(args.base.resolve()), base_precision, overrides=overrides,
-                        train_forward=False),
-                Variant("this tree", load_models(None), args.precision, overrides=overrides, train_forward=True,
-                        compile=args.compile)]
+    variants = []
+    if args.only in (None, "baseline"):
+        variants.append(Variant("baseline", load_models(args.base.resolve()), base_precision, overrides=overrides,
+                                train_forward=False))
+    if args.only in (None, "this tree"):
+        variants.append(Variant("this tree", load_models(None), args.precision, overrides=overrides,
+                                train_forward=True, compile=args.compile))
     g = torch.Generator().manual_seed(0)
     image = torch.randn(batch, 3, *overrides.get("image_size", (512, 1024)), generator=g)
     rng = np.random.default_rng(0)
@@ -174,46 +181,52 @@ def main() -> None:
     compile_s, first_loss = None, {}
     if args.compile:  # the compilation: this tree's first step, not timed as a step
         t0 = time.perf_counter()
-        first_loss["this tree"] = variants[1].step(image, points)
+        first_loss["this tree"] = variants[-1].step(image, points)
         compile_s = time.perf_counter() - t0
 
     times: dict[str, list[float]] = {v.name: [] for v in variants}
+    faults: dict[str, list[int]] = {v.name: [] for v in variants}  # minor page faults per timed step
     loads = [os.getloadavg()[0]]
     for i in range(args.warmup + args.steps):
         for v in variants if i % 2 == 0 else variants[::-1]:
+            f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             t0 = clock()
             loss = v.step(image, points)
             dt = clock() - t0
             first_loss.setdefault(v.name, loss)
             if i >= args.warmup:
                 times[v.name].append(dt)
+                faults[v.name].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
         loads.append(os.getloadavg()[0])
 
-    flops = step_flops(variants[1], image, points)
+    flops = step_flops(variants[-1], image, points)
     peak_fp32 = matmul_peak(torch.float32, clock=clock)  # on the steps' clock
     peak_bf16 = matmul_peak(torch.bfloat16, clock=clock)
-    base_med = statistics.median(times["baseline"])
+    base_med = statistics.median(times["baseline"]) if "baseline" in times else None
     print(f"{args.config} training step ({args.clock} time), baseline {base_precision}, this tree {args.precision}"
+          f"{f', {args.only} alone' if args.only else ''}"
           f"{', this tree compiled' if args.compile else ''}, "
           f"batch {batch}, {args.threads} threads, torch {torch.__version__}, "
           f"{platform.processor() or platform.machine()}; load average (1 min) during the rounds "
           f"{min(loads):.1f}-{max(loads):.1f}")
-    print(f"first-step loss: baseline {first_loss['baseline']:.6f}, this tree {first_loss['this tree']:.6f}")
+    print("first-step loss: " + ", ".join(f"{name} {loss:.6f}" for name, loss in first_loss.items()))
     if compile_s is not None:
         print(f"torch.compile: the first step of this tree (compilation included) took {compile_s:.1f} s")
     print()
-    print("| variant | min s | median s | max s | median vs baseline |")
-    print("|---|---|---|---|---|")
+    print("| variant | min s | median s | max s | median vs baseline | minor page faults per step (median) |")
+    print("|---|---|---|---|---|---|")
     for v in variants:
         t = times[v.name]
-        print(f"| {v.name} | {min(t):.2f} | {statistics.median(t):.2f} | {max(t):.2f} | "
-              f"{statistics.median(t) / base_med:.2f}x |")
-    med = statistics.median(times["this tree"])
-    print(f"\nFLOPs per step (this tree, torch.utils.flop_counter): {flops / 1e9:.0f} GFLOP; achieved "
+        ratio = f"{statistics.median(t) / base_med:.2f}x" if base_med else "-"
+        print(f"| {v.name} | {min(t):.2f} | {statistics.median(t):.2f} | {max(t):.2f} | {ratio} | "
+              f"{statistics.median(faults[v.name]):.0f} |")
+    last = variants[-1]
+    med = statistics.median(times[last.name])
+    print(f"\nFLOPs per step ({last.name}, torch.utils.flop_counter): {flops / 1e9:.0f} GFLOP; achieved "
           f"{flops / med / 1e9:.0f} GFLOP/s at the median; matmul peak (2048^3 mm, best of 5) "
           f"fp32 {peak_fp32:.0f} GFLOP/s, bf16 {peak_bf16:.0f} GFLOP/s -> "
-          f"{100 * flops / med / 1e9 / (peak_fp32 if args.precision == 'fp32' else peak_bf16):.0f}% of the "
-          f"{args.precision} peak")
+          f"{100 * flops / med / 1e9 / (peak_fp32 if last.precision == 'fp32' else peak_bf16):.0f}% of the "
+          f"{last.precision} peak")
     if args.profile:
         for v in variants:
             print(f"\n### torch.profiler, one step, {v.name}\n\n```")
