@@ -269,14 +269,14 @@ def skipped_lines(skipped: Sequence[Mapping[str, Any]], *, limit: int = SKIPPED_
 
 
 def _ranges(frames: Sequence[int]) -> str:
-    """Sorted frame numbers as ranges: [0, 1, 2, 7] -> "0-2, 7"."""
-    out: list[str] = []
+    """Frame numbers as sorted ranges: [7, 0, 1, 2] -> "0-2, 7"."""
+    runs: list[list[int]] = []  # [first, last] of each run of consecutive frames
     for f in sorted(set(frames)):
-        if out and f == int(out[-1].rsplit("-", 1)[-1]) + 1:
-            out[-1] = f"{out[-1].split('-')[0]}-{f}"
+        if runs and f == runs[-1][1] + 1:
+            runs[-1][1] = f
         else:
-            out.append(str(f))
-    return ", ".join(out)
+            runs.append([f, f])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 @dataclass
