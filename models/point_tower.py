@@ -26,6 +26,43 @@ from models.transformer import (
 )
 
 
+class _MaxOverPoints(torch.autograd.Function):
+    """`x.max(dim=1).values` of (G, k, C) with the same gradient, written by one flat index_put_.
+
+    torch's max backward zero-fills the input's shape and scatters along dim 1, which on the CPU in
+    bf16 copies the whole tensor twice; writing the G x C selected positions into a flat zero
+    buffer gives bit for bit the same gradient (the same indices: ties go to the first point, as
+    max's do) in about half the time there. In fp32/fp64 the built-in backward is as fast, so
+    `max_over_points` keeps it (benchmarks/bench_step.py, BENCHMARKS.md).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # noqa: ANN001
+        values, index = x.max(dim=1)
+        ctx.save_for_backward(index)
+        ctx.in_shape = x.shape
+        return values
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # noqa: ANN001
+        (index,) = ctx.saved_tensors
+        g, k, c = ctx.in_shape
+        rows = torch.arange(g, device=index.device).view(g, 1) * k
+        flat = (rows + index) * c + torch.arange(c, device=index.device).view(1, c)
+        out = grad.new_zeros(g * k * c)
+        out.index_put_((flat.reshape(-1),), grad.reshape(-1))
+        return out.view(g, k, c)
+
+
+def max_over_points(x: Tensor) -> Tensor:
+    """Max over the points of each group: (G, k, C) -> (G, C), the gradient to the first maximum."""
+    if x.dtype in (torch.bfloat16, torch.float16) and x.requires_grad and torch.is_grad_enabled():
+        return _MaxOverPoints.apply(x)
+    # max(dim) rather than amax: its backward routes the gradient through saved indices
+    # instead of comparing against the full input again.
+    return x.max(dim=1).values
+
+
 class MiniPointNet(nn.Module):
     """Shared over groups: per point 3->w0 (BN, ReLU) ->w1, max, concat, ->w2 (BN, ReLU) ->w3, max, ->dim.
 
@@ -57,13 +94,11 @@ class MiniPointNet(nn.Module):
         rows = neighborhoods.reshape(b * g * k, 3)  # one row per point, groups contiguous
         h = F.relu(bn0(F.linear(rows, conv0.weight[..., 0], conv0.bias)), inplace=True)  # BN over all points
         f = F.linear(h, conv1.weight[..., 0], conv1.bias).view(b * g, k, w1)
-        # max(dim) rather than amax: its backward routes the gradient through saved indices
-        # instead of comparing against the full input again.
-        pooled = f.max(dim=1).values  # (B*G, w1)
+        pooled = max_over_points(f)  # (B*G, w1)
         w_max, w_f = conv2.weight[:, :w1, 0], conv2.weight[:, w1:, 0]  # the concat order is [max, f]
         h = F.linear(f, w_f) + F.linear(pooled, w_max, conv2.bias).unsqueeze(1)  # (B*G, k, w2)
         h = F.relu(bn1(h.view(b * g * k, -1)), inplace=True)
-        token = F.linear(h, conv3.weight[..., 0], conv3.bias).view(b * g, k, -1).max(dim=1).values  # (B*G, w3)
+        token = max_over_points(F.linear(h, conv3.weight[..., 0], conv3.bias).view(b * g, k, -1))  # (B*G, w3)
         if self.l2:
             token = F.normalize(token, dim=-1)
         token = self.proj(token)

@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from models.point_tower import MiniPointNet, PointTower
+from models.point_tower import MiniPointNet, PointTower, _MaxOverPoints, max_over_points
 from orchestrator.data.grouping import group_batch
 
 # The aggregation head's arguments (what the tower's forward_head runs), small.
@@ -87,3 +87,32 @@ def test_row_gemm_tokenizer_equals_the_conv_form_forward_and_backward_float64(l2
     # Batch-norm statistics are updated the same way (train mode).
     for (name, buf), other in zip(net.named_buffers(), ref.buffers(), strict=True):
         torch.testing.assert_close(buf, other, atol=1e-6, rtol=0, msg=name)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32, torch.float64])
+def test_max_over_points_is_bit_identical_to_max_with_ties(dtype: torch.dtype) -> None:
+    # Values on a coarse grid: many groups and channels have several points tied at the maximum,
+    # where the gradient must go to the first of them (as torch.max's does), and nowhere else.
+    g = torch.Generator().manual_seed(0)
+    x = (torch.randn(6, 9, 5, generator=g) * 2).round().to(dtype)
+    upstream = torch.randn(6, 5, generator=g).to(dtype)
+    x_ref, x_new = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    ref = x_ref.max(dim=1).values
+    new = _MaxOverPoints.apply(x_new)
+    (grad_ref,) = torch.autograd.grad(ref, x_ref, upstream)
+    (grad_new,) = torch.autograd.grad(new, x_new, upstream)
+    assert int(((x == x.amax(dim=1, keepdim=True)).sum(dim=1) > 1).sum()) > 5  # the ties are there
+    bits = {torch.bfloat16: torch.int16, torch.float16: torch.int16, torch.float32: torch.int32,
+            torch.float64: torch.int64}[dtype]
+    assert torch.equal(new.view(bits), ref.view(bits))
+    assert torch.equal(grad_new.view(bits), grad_ref.view(bits))  # +0.0 off the maxima, as max's zeros
+    assert torch.count_nonzero(grad_new) <= 6 * 5
+
+
+def test_max_over_points_takes_its_own_backward_in_half_precision_only() -> None:
+    x = torch.randn(2, 4, 3, requires_grad=True)
+    assert type(max_over_points(x).grad_fn).__name__ == "MaxBackward0"
+    xb = x.detach().bfloat16().requires_grad_(True)
+    assert type(max_over_points(xb).grad_fn).__name__ == "_MaxOverPointsBackward"
+    with torch.no_grad():
+        assert max_over_points(xb).grad_fn is None

@@ -65,7 +65,8 @@ def _create_store(ws: Path) -> None:
     """The store's schema made before the first launch: the watcher below reads the store while the
     launch starts, and two processes migrating one fresh SQLite file at once trip over each other."""
     (ws / "mlruns").mkdir(exist_ok=True)
-    assert tracking.find_runs(experiment=NAME, uri=_uri(ws)) == []
+    tracking.client(_uri(ws))  # opening a client creates the schema (reads alone leave a missing store alone)
+    assert (ws / "mlruns" / "mlflow.db").is_file() and tracking.find_runs(experiment=NAME, uri=_uri(ws)) == []
 
 
 # ----------------------------------------------------------------------------- watching a launch
