@@ -23,6 +23,7 @@ from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN
+from orchestrator.data.lineage import CurrentDigests
 from orchestrator.storage import default_journal_path, open_storage
 from orchestrator.study import PlanEntry, RunRecord, Study, make_plan
 
@@ -80,9 +81,30 @@ class LaunchResult:
         return (self.wall_s * self.workers - self.runs_s) / self.executed
 
 
-def finished_hashes(study: Study) -> set[str]:
-    return {r.tags.get(T.CONFIG_HASH, "") for r in tracking.find_runs(experiment=study.name)
-            if r.status == "FINISHED"}
+def current_data(study: Study) -> CurrentDigests:
+    """Judges whether a finished run of the study trained on its data as the data is now."""
+    return CurrentDigests({r.config_hash: r.config.data.path for r in study.unique_runs()})
+
+
+def finished_hashes(study: Study, *, warn: bool = False) -> set[str]:
+    """Config hashes with a FINISHED run on the study's data as it is now (see CurrentDigests);
+    `warn`: say how many finished runs trained on data that has changed since."""
+    data, done, stale = current_data(study), set(), 0
+    for r in tracking.find_runs(experiment=study.name):
+        if r.status == "FINISHED":
+            if data.current_run(r, hash_tag=T.CONFIG_HASH):
+                done.add(r.tags.get(T.CONFIG_HASH, ""))
+            else:
+                stale += 1
+    if warn:
+        _warn_changed_data(study, stale)
+    return done
+
+
+def _warn_changed_data(study: Study, stale: int) -> None:
+    if stale:
+        log.warning("%d finished run(s) of %s trained on data that has changed since (dataset digest): "
+                    "they no longer count as done and run again", stale, study.name)
 
 
 def close_ghost_launches(study: Study, *, grace_s: float = w.GRACE_S) -> list[str]:
@@ -115,8 +137,10 @@ def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> l
     saved. Nothing is left to run for these configs, so no worker would do it. Returns the hashes tidied."""
     runs = [r for r in tracking.find_runs(experiment=study.name)
             if T.ROW in r.tags and r.tags.get(T.KIND, T.TRAIN_KIND) == T.TRAIN_KIND]
+    data = current_data(study)  # a run finished on data since regenerated is no reason to close a new attempt
     finished = {r.tags[T.CONFIG_HASH]: r for r in runs
-                if r.status == "FINISHED" and HASH_PATTERN.fullmatch(r.tags.get(T.CONFIG_HASH, ""))}  # a path below
+                if r.status == "FINISHED" and HASH_PATTERN.fullmatch(r.tags.get(T.CONFIG_HASH, ""))  # a path below
+                and data.current_run(r, hash_tag=T.CONFIG_HASH)}
     tidied = []
     for h, keep in finished.items():
         dead = any(r.status == "RUNNING" and r.tags.get(T.CONFIG_HASH) == h for r in runs)
@@ -133,15 +157,21 @@ def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> l
 
 
 def run_records(study: Study) -> list[RunRecord]:
-    """The tracking store's child runs of the study (oldest first) as RunRecords."""
-    out = []
+    """The tracking store's child runs of the study (oldest first) as RunRecords. FINISHED runs that
+    trained on other data than the study's folders hold now are left out (with a warning): their
+    configs are pending again."""
+    out, data, stale = [], current_data(study), 0
     for r in tracking.find_runs(experiment=study.name):
         h = r.tags.get(T.CONFIG_HASH)
         if not h or r.tags.get(T.KIND) == T.LAUNCH_KIND:
             continue
+        if r.status == "FINISHED" and not data.current_run(r, hash_tag=T.CONFIG_HASH):
+            stale += 1
+            continue
         duration = r.active_seconds
         out.append(RunRecord(run_id=r.run_id, config_hash=h, status=r.status, duration_s=duration,
                              metrics=r.metrics, tags=r.tags))
+    _warn_changed_data(study, stale)
     return out
 
 
@@ -196,7 +226,7 @@ def run_study(
     queue.check_overrides(study.overrides, joining=launch == "work")  # before anything is written
     close_ghost_launches(study, grace_s=qs.grace_s)
     close_dead_attempts(study, checkpoints=checkpoints or w.CHECKPOINTS)
-    done_before = finished_hashes(study)
+    done_before = finished_hashes(study, warn=True)
     runs = study.unique_runs()
     todo = [r for r in runs if r.config_hash not in done_before]
     if not todo:

@@ -30,6 +30,7 @@ import dataclasses
 import json
 import logging
 import platform
+import shutil
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ from optuna.trial import FrozenTrial, TrialState
 from orchestrator import tags as T
 from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN, RunConfig, config_hash
+from orchestrator.data.lineage import CurrentDigests
 from orchestrator.errors import UserError
 from orchestrator.storage import CORE_ATTRS, QUEUE_STUDY_PREFIX, QueueStorage, open_storage
 from orchestrator.study import PlannedRun
@@ -301,8 +303,7 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
             if queue.is_duplicate(job):
                 queue.finish_trial(job.trial_id, state=TrialState.PRUNED, outcome=DUPLICATE)
                 continue
-            if any(r.status == "FINISHED"
-                   for r in tracking.find_runs(experiment=spec.experiment, tags={T.CONFIG_HASH: job.config_hash})):
+            if _already_done(job, spec=spec):
                 queue.finish_trial(job.trial_id, state=TrialState.PRUNED, outcome=ALREADY_DONE)
                 continue
             if not _run_job(job, spec=spec, queue=queue, run_fn=run_fn, emit=emit):
@@ -312,6 +313,25 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
     finally:
         emit(WorkerEvent(worker=spec.index, kind="exit"))
     return failed
+
+
+def _already_done(job: Job, *, spec: StudyWorkerSpec) -> bool:
+    """Whether a FINISHED run of the job's config trained on its data as the data is now. Attempts
+    that trained on data that has changed since (regenerated in place) are not resumed: the run's
+    folder (checkpoints, its clock) is cleared and the run starts afresh in a new MLflow run."""
+    from orchestrator import tracking
+
+    runs = tracking.find_runs(experiment=spec.experiment, tags={T.CONFIG_HASH: job.config_hash})
+    data = CurrentDigests({job.config_hash: job.config.data.path})
+    if any(r.status == "FINISHED" and data.current_run(r, hash_tag=T.CONFIG_HASH) for r in runs):
+        return True
+    stale = [r.run_id for r in runs if not data.current_run(r, hash_tag=T.CONFIG_HASH)]
+    run_dir = Path(spec.checkpoints) / spec.study / job.config_hash
+    if stale and run_dir.exists():
+        log.warning("run %s: its earlier attempt(s) %s trained on data that has changed since: starting afresh",
+                    job.config_hash, ", ".join(stale))
+        shutil.rmtree(run_dir)
+    return False
 
 
 def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[..., Any],

@@ -388,6 +388,9 @@ class RunSummary:
     metrics: dict[str, float]  # latest value per key
     start_s: float | None  # epoch seconds
     end_s: float | None
+    # The content digest of the dataset the run trained on (its "train" MLflow dataset input, else
+    # its first one); None for a run that logged none.
+    data_digest: str | None = None
 
     @property
     def active_seconds(self) -> float | None:
@@ -429,10 +432,17 @@ def find_runs(
                 metrics={metric_key(k): v for k, v in run.data.metrics.items()},
                 start_s=run.info.start_time / 1000 if run.info.start_time else None,
                 end_s=run.info.end_time / 1000 if run.info.end_time else None,
+                data_digest=_train_digest(run),
             ))
         token = page.token
         if not token:
             return out
+
+
+def _train_digest(run: Any) -> str | None:
+    inputs = run.inputs.dataset_inputs if run.inputs else []
+    contexts = {t.value: d.dataset.digest for d in inputs for t in d.tags if t.key == "mlflow.data.context"}
+    return contexts.get("train") or (inputs[0].dataset.digest if inputs else None)
 
 
 def _quote(value: str) -> str:

@@ -11,6 +11,7 @@ profile next to the digest.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,3 +65,36 @@ def describe(data: DataConfig) -> DatasetLineage:
     frames = {str(n): e.get("frames") for n, e in sequences.items() if isinstance(e, dict)}
     profile = {"source": meta.get("source"), "splits": splits, "frames": frames}
     return DatasetLineage(name=root.name, path=root, digest=dataset_digest(root), profile=profile)
+
+
+class CurrentDigests:
+    """The digests of prepared datasets as they are now, each folder read once (per instance).
+
+    A finished run counts as done only when it trained on the data its config names *as that data is
+    now*: the digest it recorded (`RunSummary.data_digest`) equals the folder's current one. Unknown on
+    either side (a run that logged no dataset, a folder without dataset.yaml, a hash not in `paths`)
+    counts as the same data, so only a digest that changed - data regenerated or re-prepared in place
+    - marks a run as trained on other data, and it runs again.
+    """
+
+    def __init__(self, paths: Mapping[str, str | Path] | None = None) -> None:
+        self.paths = dict(paths or {})  # config hash -> the data folder its config names
+        self._by_path: dict[Path, str | None] = {}
+
+    def of(self, path: str | Path) -> str | None:
+        root = Path(path).resolve()
+        if root not in self._by_path:
+            try:
+                self._by_path[root] = dataset_digest(root) if (root / SPLIT_FILE).is_file() else None
+            except (OSError, yaml.YAMLError):  # an index went missing: the run itself will say what
+                self._by_path[root] = None
+        return self._by_path[root]
+
+    def current(self, *, recorded: str | None, path: str | Path) -> bool:
+        now = self.of(path)
+        return recorded is None or now is None or recorded == now
+
+    def current_run(self, run: Any, *, hash_tag: str) -> bool:
+        """`current` for a tracked run (tags, data_digest) through its config hash's folder."""
+        path = self.paths.get(run.tags.get(hash_tag, ""))
+        return path is None or self.current(recorded=run.data_digest, path=path)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator import tags
+from orchestrator.data.lineage import CurrentDigests
 from orchestrator.errors import UserError
 from orchestrator.report.compute import QueryOutcomes, Report, RunResult, compute_report, resolve_metrics
 from orchestrator.report.metrics import parse_metric, sequences
@@ -34,16 +35,21 @@ def outcomes_from_csv(text: str) -> QueryOutcomes:
 
 
 def load_results(study: Study, *, cache: Path | None = None) -> list[RunResult]:
-    """The latest FINISHED training run per config hash of the study, with its per-query test outcomes."""
+    """The latest FINISHED training run per config hash of the study, with its per-query test outcomes.
+
+    Runs that trained on other data than the study's folders hold now (`CurrentDigests`) are left out:
+    a table never mixes results of regenerated data with the old ones."""
     from orchestrator import tracking
 
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # no bars in a report
     planned = {r.config_hash: r for r in study.unique_runs()}
+    data = CurrentDigests({h: r.config.data.path for h, r in planned.items()})
     latest: dict[str, tracking.RunSummary] = {}
     for rec in tracking.find_runs(experiment=study.name):
         h = rec.tags.get(tags.CONFIG_HASH)
         # evaluation runs of a checkpoint carry the same config hash: only training runs make the table
-        if h in planned and rec.status == "FINISHED" and rec.tags.get(tags.KIND, tags.TRAIN_KIND) == tags.TRAIN_KIND:
+        if (h in planned and rec.status == "FINISHED" and rec.tags.get(tags.KIND, tags.TRAIN_KIND) == tags.TRAIN_KIND
+                and data.current_run(rec, hash_tag=tags.CONFIG_HASH)):
             latest[h] = rec
     out = []
     with tempfile.TemporaryDirectory() as tmp:
