@@ -198,14 +198,11 @@ def launch(name: str, *, workers: int | None, devices: str | None, storage: str 
 def preflight_study(s: st.Study) -> None:
     """Before any worker starts: every run's data, batch and pretrained weights; the output folders."""
     from orchestrator import preflight
+    from orchestrator.launch import finished_hashes
     from orchestrator.uri import sqlite_path, tracking_uri
 
     store = sqlite_path(tracking_uri())
-    done: set[str] = set()
-    if store is None or store.is_file():  # no store file yet: nothing finished (asking MLflow would create it)
-        from orchestrator.launch import finished_hashes
-
-        done = finished_hashes(s)
+    done = finished_hashes(s)  # a store that does not exist yet is not created by reading it
     todo = [r.config for r in s.unique_runs() if r.config_hash not in done]
     outputs = [Path("mlruns"), *([store.parent] if store else [])]
     preflight.check_runs(todo, outputs=outputs)
