@@ -303,7 +303,7 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
             if queue.is_duplicate(job):
                 queue.finish_trial(job.trial_id, state=TrialState.PRUNED, outcome=DUPLICATE)
                 continue
-            if _already_done(job, spec=spec):
+            if _done_else_fresh_start(job, spec=spec):
                 queue.finish_trial(job.trial_id, state=TrialState.PRUNED, outcome=ALREADY_DONE)
                 continue
             if not _run_job(job, spec=spec, queue=queue, run_fn=run_fn, emit=emit):
@@ -315,7 +315,7 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
     return failed
 
 
-def _already_done(job: Job, *, spec: StudyWorkerSpec) -> bool:
+def _done_else_fresh_start(job: Job, *, spec: StudyWorkerSpec) -> bool:
     """Whether a FINISHED run of the job's config trained on its data as the data is now. Attempts
     that trained on data that has changed since (regenerated in place) are not resumed: the run's
     folder (checkpoints, its clock) is cleared and the run starts afresh in a new MLflow run."""
