@@ -20,8 +20,8 @@ import torch
 from models.i2ploc import build_model
 from orchestrator import tracking
 from orchestrator.config import parse_set_options, resolve_config
-from orchestrator.data.layout import DEFAULT_LAYOUT
 from orchestrator.data.datasets import build_datasets
+from orchestrator.data.layout import DEFAULT_LAYOUT
 from orchestrator.log import setup_logging
 from orchestrator.runner import execute_run
 from orchestrator.train import evaluate_model, resolve_precision, seed_everything

@@ -274,7 +274,6 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
     torch overlaps the launcher's own set-up): it waits there for the parent run id.
     """
     run_fn = w.prepare_process(spec)  # device and threads bound before torch is imported anywhere here
-    from orchestrator import tracking
 
     if gate is not None:
         try:
