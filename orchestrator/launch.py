@@ -81,18 +81,13 @@ class LaunchResult:
         return (self.wall_s * self.workers - self.runs_s) / self.executed
 
 
-def current_data(study: Study) -> CurrentDigests:
-    """Judges whether a finished run of the study trained on its data as the data is now."""
-    return CurrentDigests({r.config_hash: r.config.data.path for r in study.unique_runs()})
-
-
 def finished_hashes(study: Study, *, warn: bool = False) -> set[str]:
     """Config hashes with a FINISHED run on the study's data as it is now (see CurrentDigests);
     `warn`: say how many finished runs trained on data that has changed since."""
-    data, done, stale = current_data(study), set(), 0
+    data, done, stale = CurrentDigests.for_runs(study.unique_runs()), set(), 0
     for r in tracking.find_runs(experiment=study.name):
         if r.status == "FINISHED":
-            if data.current_run(r, hash_tag=T.CONFIG_HASH):
+            if data.current_run(r):
                 done.add(r.tags.get(T.CONFIG_HASH, ""))
             else:
                 stale += 1
@@ -137,10 +132,11 @@ def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> l
     saved. Nothing is left to run for these configs, so no worker would do it. Returns the hashes tidied."""
     runs = [r for r in tracking.find_runs(experiment=study.name)
             if T.ROW in r.tags and r.tags.get(T.KIND, T.TRAIN_KIND) == T.TRAIN_KIND]
-    data = current_data(study)  # a run finished on data since regenerated is no reason to close a new attempt
+    # A run finished on data since regenerated is no reason to close a new attempt.
+    data = CurrentDigests.for_runs(study.unique_runs())
     finished = {r.tags[T.CONFIG_HASH]: r for r in runs
                 if r.status == "FINISHED" and HASH_PATTERN.fullmatch(r.tags.get(T.CONFIG_HASH, ""))  # a path below
-                and data.current_run(r, hash_tag=T.CONFIG_HASH)}
+                and data.current_run(r)}
     tidied = []
     for h, keep in finished.items():
         dead = any(r.status == "RUNNING" and r.tags.get(T.CONFIG_HASH) == h for r in runs)
@@ -160,12 +156,12 @@ def run_records(study: Study) -> list[RunRecord]:
     """The tracking store's child runs of the study (oldest first) as RunRecords. FINISHED runs that
     trained on other data than the study's folders hold now are left out (with a warning): their
     configs are pending again."""
-    out, data, stale = [], current_data(study), 0
+    out, data, stale = [], CurrentDigests.for_runs(study.unique_runs()), 0
     for r in tracking.find_runs(experiment=study.name):
         h = r.tags.get(T.CONFIG_HASH)
         if not h or r.tags.get(T.KIND) == T.LAUNCH_KIND:
             continue
-        if r.status == "FINISHED" and not data.current_run(r, hash_tag=T.CONFIG_HASH):
+        if r.status == "FINISHED" and not data.current_run(r):
             stale += 1
             continue
         duration = r.active_seconds

@@ -321,10 +321,10 @@ def _done_else_fresh_start(job: Job, *, spec: StudyWorkerSpec) -> bool:
     from orchestrator import tracking
 
     runs = tracking.find_runs(experiment=spec.experiment, tags={T.CONFIG_HASH: job.config_hash})
-    data = CurrentDigests({job.config_hash: job.config.data.path})
-    if any(r.status == "FINISHED" and data.current_run(r, hash_tag=T.CONFIG_HASH) for r in runs):
+    data = CurrentDigests.for_runs([job])
+    if any(r.status == "FINISHED" and data.current_run(r) for r in runs):
         return True
-    stale = [r.run_id for r in runs if not data.current_run(r, hash_tag=T.CONFIG_HASH)]
+    stale = [r.run_id for r in runs if not data.current_run(r)]
     run_dir = Path(spec.checkpoints) / spec.study / job.config_hash
     if stale and run_dir.exists():
         log.warning("run %s: its earlier attempt(s) %s trained on data that has changed since: starting afresh",

@@ -37,6 +37,7 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 from mlflow import MlflowClient  # noqa: E402  (after the telemetry switch above)
 from mlflow.entities import Metric, Param, RunTag  # noqa: E402
 from mlflow.exceptions import MlflowException  # noqa: E402
+from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT  # noqa: E402
 
 from orchestrator import tags as T  # noqa: E402
 from orchestrator.errors import UserError  # noqa: E402
@@ -441,7 +442,7 @@ def find_runs(
 
 def _train_digest(run: Any) -> str | None:
     inputs = run.inputs.dataset_inputs if run.inputs else []
-    contexts = {t.value: d.dataset.digest for d in inputs for t in d.tags if t.key == "mlflow.data.context"}
+    contexts = {t.value: d.dataset.digest for d in inputs for t in d.tags if t.key == MLFLOW_DATASET_CONTEXT}
     return contexts.get("train") or (inputs[0].dataset.digest if inputs else None)
 
 
@@ -573,7 +574,6 @@ def log_dataset(tracker: RunTracker, *, name: str, path: Path, digest: str, cont
         return  # tracking off
     from mlflow.data.dataset_source_registry import resolve_dataset_source
     from mlflow.entities import Dataset, DatasetInput, InputTag
-    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
     with warnings.catch_warnings():  # a file: URI matches MLflow's local source twice; it says so
         warnings.simplefilter("ignore", UserWarning)
@@ -591,7 +591,7 @@ def run_datasets(run_id: str, *, uri: str | None = None) -> list[dict[str, str]]
     for item in run.inputs.dataset_inputs if run.inputs else []:
         tags = {t.key: t.value for t in item.tags}
         out.append({"name": item.dataset.name, "digest": item.dataset.digest, "source": item.dataset.source,
-                    "context": tags.get("mlflow.data.context", ""), "profile": item.dataset.profile or ""})
+                    "context": tags.get(MLFLOW_DATASET_CONTEXT, ""), "profile": item.dataset.profile or ""})
     return out
 
 

@@ -11,13 +11,14 @@ profile next to the digest.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from orchestrator import tags as T
 from orchestrator.config import DataConfig
 
 SPLIT_FILE = "dataset.yaml"
@@ -81,6 +82,11 @@ class CurrentDigests:
         self.paths = dict(paths or {})  # config hash -> the data folder its config names
         self._by_path: dict[Path, str | None] = {}
 
+    @classmethod
+    def for_runs(cls, runs: Iterable[Any]) -> CurrentDigests:
+        """For planned runs or queued jobs (`config_hash`, `config.data.path`)."""
+        return cls({r.config_hash: r.config.data.path for r in runs})
+
     def of(self, path: str | Path) -> str | None:
         root = Path(path).resolve()
         if root not in self._by_path:
@@ -90,11 +96,8 @@ class CurrentDigests:
                 self._by_path[root] = None
         return self._by_path[root]
 
-    def current(self, *, recorded: str | None, path: str | Path) -> bool:
-        now = self.of(path)
-        return recorded is None or now is None or recorded == now
-
-    def current_run(self, run: Any, *, hash_tag: str) -> bool:
-        """`current` for a tracked run (tags, data_digest) through its config hash's folder."""
-        path = self.paths.get(run.tags.get(hash_tag, ""))
-        return path is None or self.current(recorded=run.data_digest, path=path)
+    def current_run(self, run: Any) -> bool:
+        """Whether a tracked run (its config-hash tag, `data_digest`) trained on its folder's data as it is now."""
+        path = self.paths.get(run.tags.get(T.CONFIG_HASH, ""))
+        now = None if path is None else self.of(path)
+        return run.data_digest is None or now is None or run.data_digest == now

@@ -43,13 +43,13 @@ def load_results(study: Study, *, cache: Path | None = None) -> list[RunResult]:
 
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # no bars in a report
     planned = {r.config_hash: r for r in study.unique_runs()}
-    data = CurrentDigests({h: r.config.data.path for h, r in planned.items()})
+    data = CurrentDigests.for_runs(planned.values())
     latest: dict[str, tracking.RunSummary] = {}
     for rec in tracking.find_runs(experiment=study.name):
         h = rec.tags.get(tags.CONFIG_HASH)
         # evaluation runs of a checkpoint carry the same config hash: only training runs make the table
         if (h in planned and rec.status == "FINISHED" and rec.tags.get(tags.KIND, tags.TRAIN_KIND) == tags.TRAIN_KIND
-                and data.current_run(rec, hash_tag=tags.CONFIG_HASH)):
+                and data.current_run(rec)):
             latest[h] = rec
     out = []
     with tempfile.TemporaryDirectory() as tmp:
