@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
-from typing import Literal
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.image_tower import CheckpointError
-from models.saliency import SaliencyHead, TowerOutput
+from models.netvlad import SEAttention
+from models.pointnetvlad import PointNetVLADTower
+from models.saliency import TowerOutput, plain_netvlad_head
 from models.spherical import SphereConv2d, gather_taps, sphere_sampling_grid
 from models.transformer import TowerFeatures
 
@@ -30,28 +30,6 @@ log = logging.getLogger(__name__)
 
 RESNET18_BLOCKS = (2, 2, 2, 2)
 RESNET18_WIDTHS = (64, 128, 256, 512)
-
-
-class SEAttention(nn.Module):
-    """Squeeze-and-excitation over dim 1 of (B, C, ...): mean over the rest -> C/r -> C -> sigmoid scale.
-
-    Both Linears are bias-free and start at N(0, 0.001), as in the released baseline: the gate
-    starts at sigmoid(~0) = 0.5 for every channel, i.e. a uniform rescaling.
-    """
-
-    def __init__(self, *, channels: int, reduction: int) -> None:
-        super().__init__()
-        if channels < reduction or reduction < 1:
-            raise ValueError(f"SE needs channels >= reduction >= 1, got {channels=} {reduction=}")
-        self.squeeze = nn.Linear(channels, channels // reduction, bias=False)
-        self.excite = nn.Linear(channels // reduction, channels, bias=False)
-        for lin in (self.squeeze, self.excite):
-            nn.init.normal_(lin.weight, std=0.001)
-
-    def forward(self, x: Tensor) -> Tensor:
-        pooled = x.flatten(2).mean(dim=-1)  # (B, C)
-        gate = torch.sigmoid(self.excite(F.relu(self.squeeze(pooled))))
-        return x * gate.view(*gate.shape, *([1] * (x.ndim - 2)))
 
 
 class SphereMaxPool2d(nn.Module):
@@ -197,17 +175,9 @@ class SphereImageTower(nn.Module):
         return self.backbone.load_torchvision_state_dict(state, source=source)
 
 
-def plain_netvlad_head(*, dim: int, clusters: int, out_dim: int, variant: Literal["netvlad", "loupe"]) -> SaliencyHead:
-    """NetVLAD over every token, unweighted: a `SaliencyHead` that never receives scores."""
-    return SaliencyHead(dim=dim, clusters=clusters, out_dim=out_dim, variant=variant, heads="mean",
-                        weighting="normalized", aggregate_cls=False, token_l2=False)
-
-
 def ae_spherical_towers(*, image_size: tuple[int, int], image_widths: Sequence[int], point_widths: Sequence[int],
                         stn_widths: Sequence[int], clusters: int, out_dim: int) -> tuple[nn.Module, nn.Module]:
     """(SphereResNet image tower, PointNetVLAD point tower) of AE-Spherical / SCNN-Contrast."""
-    from models.pointnetvlad import PointNetVLADTower  # imports this module: kept local to avoid a cycle
-
     image = SphereImageTower(image_size=image_size, widths=image_widths, clusters=clusters, out_dim=out_dim)
     point = PointNetVLADTower(widths=point_widths, stn_widths=stn_widths, clusters=clusters, out_dim=out_dim)
     return image, point

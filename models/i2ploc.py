@@ -6,12 +6,13 @@ The towers, their heads and the model take flat keyword arguments; no module see
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 from torch import Tensor, nn
 
 from models.config import ModelConfig
-from models.image_tower import ImageTower, read_checkpoint
+from models.image_tower import ImageTower
 from models.point_tower import PointTower
 from models.saliency import TowerOutput
 from models.transformer import ScoreMode
@@ -79,10 +80,17 @@ def score_mode(cfg: ModelConfig) -> ScoreMode:
     return "attention" if cfg.saliency_source == "attention" else "code_proxy"
 
 
-def build_model(cfg: ModelConfig) -> SaliencyI2PLoc:
-    """The model of `cfg`; loads `cfg.pretrained` into the image tower if set (strict, names dropped keys)."""
-    # Read the file first: a wrong path fails before the (large) model is built.
-    state = read_checkpoint(cfg.pretrained) if cfg.pretrained else None
+def build_model(cfg: ModelConfig, *, pretrained: Mapping[str, Tensor] | None = None) -> SaliencyI2PLoc:
+    """The model of `cfg`, with `pretrained` (the state dict of the file `cfg.pretrained` names) loaded
+    strictly into the towers the family starts from it (dropped keys named).
+
+    No file is read here (orchestrator.weights reads it): a config naming a file without its state
+    is an error rather than a silently random start.
+    """
+    if (cfg.pretrained is None) != (pretrained is None):
+        raise ValueError(f"model.pretrained={cfg.pretrained!r} needs its state dict and only then: "
+                         f"got {'none' if pretrained is None else 'one'} (orchestrator.weights.build_model reads it)")
+    state = pretrained
     if cfg.family != "saliencyi2ploc":
         return _build_baseline(cfg, state)
     scores = score_mode(cfg)
@@ -107,7 +115,7 @@ def build_model(cfg: ModelConfig) -> SaliencyI2PLoc:
     return model
 
 
-def _build_baseline(cfg: ModelConfig, state: dict[str, Any] | None) -> SaliencyI2PLoc:
+def _build_baseline(cfg: ModelConfig, state: Mapping[str, Tensor] | None) -> SaliencyI2PLoc:
     """AE-Spherical / LIP-Loc towers (METHOD.md section 8) in the same container and interface."""
     if cfg.family == "ae_spherical":
         from models.ae_spherical import ae_spherical_towers

@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Literal
 
 import torch
@@ -139,9 +138,9 @@ class ImageTower(nn.Module):
         if unexpected or missing:
             parts = []
             if missing:
-                parts.append(f"missing keys: {_names(missing)}")
+                parts.append(f"missing keys: {key_list(missing)}")
             if unexpected:
-                parts.append(f"unexpected keys: {_names(unexpected)}")
+                parts.append(f"unexpected keys: {key_list(unexpected)}")
             raise CheckpointError(f"{source}: does not fit the image tower (a timm ViT state dict): {'; '.join(parts)}")
         new: dict[str, Tensor] = {k: own[k] for k in fresh}
         wrong: list[str] = []
@@ -156,7 +155,7 @@ class ImageTower(nn.Module):
                 continue
             new[key] = value.to(dtype=target.dtype)
         if wrong:
-            raise CheckpointError(f"{source}: wrong shapes: {_names(wrong)}")
+            raise CheckpointError(f"{source}: wrong shapes: {key_list(wrong)}")
         new.update({k: v for k, v in current.items() if k.startswith("head.")})
         self.load_state_dict(new, strict=True)
         if dropped:
@@ -182,30 +181,7 @@ class ImageTower(nn.Module):
         )
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
-    """A state dict from a file (a plain state dict, or a dict holding one under "state_dict"/"model")."""
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"pretrained checkpoint {p}: file not found")
-    try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as err:  # any load failure means "not a checkpoint" to the user
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise CheckpointError(f"pretrained checkpoint {p}: not a torch checkpoint ({first[:160]})") from None
-    if isinstance(obj, Mapping):
-        for key in ("state_dict", "model"):
-            if isinstance(obj.get(key), Mapping):
-                obj = obj[key]
-                break
-    if not isinstance(obj, Mapping):
-        raise CheckpointError(f"pretrained checkpoint {p}: expected a state dict, got {type(obj).__name__}")
-    not_tensors = sorted(str(k) for k, v in obj.items() if not isinstance(k, str) or not isinstance(v, Tensor))
-    if not_tensors:
-        raise CheckpointError(f"pretrained checkpoint {p}: entries that are not tensors: {_names(not_tensors)}")
-    return dict(obj)
-
-
-def _names(keys: Sequence[str], limit: int = 6) -> str:
+def key_list(keys: Sequence[str], limit: int = 6) -> str:
     # No square brackets: the CLI prints messages through rich, which would read them as markup.
     shown = ", ".join(keys[:limit])
     return f"{shown}{f', ... (+{len(keys) - limit} more)' if len(keys) > limit else ''}"

@@ -11,7 +11,7 @@ Two separate encoders of the same kind, chosen by `encoder`:
   ViT-S/16; smaller presets shrink it.
 Each encoder is followed by a projection head Linear 2048 -> D -> GELU -> Linear D -> D ->
 dropout 0.1 -> residual -> LayerNorm. The camera tower sees the image as the data layer gives
-it; the LiDAR tower sees the cropped range image of the cloud (`orchestrator.data.range_image`),
+it; the LiDAR tower sees the cropped range image of the cloud (`models.range_image`),
 computed here from the `centers` of the grouped submap (with `group_size = 1` and `point_tokens`
 = `data.num_points`, every sampled point).
 
@@ -34,9 +34,9 @@ import torch
 from torch import Tensor, nn
 
 from models.image_tower import CheckpointError, ImageTower
+from models.range_image import lidar_input
 from models.saliency import TowerOutput
 from models.transformer import TowerFeatures
-from orchestrator.data.range_image import lidar_input
 
 log = logging.getLogger(__name__)
 

@@ -92,3 +92,25 @@ class NetVLAD(nn.Module):
         if self.proj_bn is not None:
             y = self.gating(self.proj_bn(y))
         return F.normalize(y, dim=-1), assignment
+
+
+class SEAttention(nn.Module):
+    """Squeeze-and-excitation over dim 1 of (B, C, ...): mean over the rest -> C/r -> C -> sigmoid scale.
+
+    Both Linears are bias-free and start at N(0, 0.001), as in the released baseline: the gate
+    starts at sigmoid(~0) = 0.5 for every channel, i.e. a uniform rescaling.
+    """
+
+    def __init__(self, *, channels: int, reduction: int) -> None:
+        super().__init__()
+        if channels < reduction or reduction < 1:
+            raise ValueError(f"SE needs channels >= reduction >= 1, got {channels=} {reduction=}")
+        self.squeeze = nn.Linear(channels, channels // reduction, bias=False)
+        self.excite = nn.Linear(channels // reduction, channels, bias=False)
+        for lin in (self.squeeze, self.excite):
+            nn.init.normal_(lin.weight, std=0.001)
+
+    def forward(self, x: Tensor) -> Tensor:
+        pooled = x.flatten(2).mean(dim=-1)  # (B, C)
+        gate = torch.sigmoid(self.excite(F.relu(self.squeeze(pooled))))
+        return x * gate.view(*gate.shape, *([1] * (x.ndim - 2)))

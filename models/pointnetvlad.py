@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from models.ae_spherical import SEAttention, plain_netvlad_head
-from models.saliency import TowerOutput
+from models.netvlad import SEAttention
+from models.saliency import TowerOutput, plain_netvlad_head
 from models.transformer import TowerFeatures
 
 PAPER_WIDTHS = (64, 64, 64, 128, 1024)  # per-point convs; the feature STN acts after the second

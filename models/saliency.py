@@ -75,3 +75,9 @@ class SaliencyHead(nn.Module):
         descriptor, assignment = self.netvlad(tokens, weights)
         return TowerOutput(descriptor=descriptor, tokens=tokens, saliency=weights, assignment=assignment,
                            grid=feats.grid)
+
+
+def plain_netvlad_head(*, dim: int, clusters: int, out_dim: int, variant: Literal["netvlad", "loupe"]) -> SaliencyHead:
+    """NetVLAD over every token, unweighted: a `SaliencyHead` that never receives scores."""
+    return SaliencyHead(dim=dim, clusters=clusters, out_dim=out_dim, variant=variant, heads="mean",
+                        weighting="normalized", aggregate_cls=False, token_l2=False)

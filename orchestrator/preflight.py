@@ -91,8 +91,8 @@ def check_pretrained(cfg: RunConfig) -> None:
     """`model.pretrained`, when set, loads (weights_only) and fits the model's image tower."""
     if not cfg.model.pretrained:
         return
-    from models.i2ploc import build_model
     from models.image_tower import CheckpointError
+    from orchestrator.weights import build_model
 
     try:
         build_model(cfg.model)

@@ -7,13 +7,18 @@ evaluates the test split once from that checkpoint and draws the run's diagnosti
 `run_dir/last.pt` names a run), provenance, the final
 metrics and artifacts, and the terminal status:
 FINISHED; FAILED with the error as a tag (NaN loss, any exception); KILLED on Ctrl-C (the
-KeyboardInterrupt is re-raised afterwards so that a study loop stops too); or the status a
-StopRun from the epoch callback asks for, with its reason as a tag.
+KeyboardInterrupt is re-raised afterwards so that a study loop stops too); KILLED and tagged
+`i2ploc.preempted` when a stop signal made the loop checkpoint and stop (`Preempted` is re-raised:
+the run is resumable, on this host from its folder, elsewhere from the artifact store, see
+orchestrator.checkpoint_sync); or the status a StopRun from the epoch callback asks for, with its
+reason as a tag.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import platform
 import tempfile
 import time
 import traceback
@@ -24,6 +29,7 @@ from typing import Any
 
 from orchestrator import tags as T
 from orchestrator import tracking
+from orchestrator.checkpoint_sync import CheckpointSync, fetch_if_missing
 from orchestrator.config import (
     RunConfig,
     config_hash,
@@ -51,6 +57,8 @@ from orchestrator.train import (
     resolve_precision,
     train,
 )
+from orchestrator.train.loop import StepCallback
+from orchestrator.train.stop import Preempted
 from orchestrator.uri import portable_path, project_root, resolve_portable
 
 log = logging.getLogger(__name__)
@@ -84,22 +92,33 @@ def execute_run(
     quiet: bool = True,
     tracking_enabled: bool = True,
     device: str | None = None,
+    step_callback: StepCallback | None = None,
+    checkpoint_every_s: float | None = None,
 ) -> RunOutcome:
     """Train and evaluate one run inside one MLflow run; resumes from run_dir/last.pt when present.
 
-    `tracking_enabled=False` runs the same loop with a null tracker (the overhead benchmark).
-    User errors in the data or config (DataError, ConfigError) are raised before any run is created.
+    A run of a study or a tuning trial (its `tags` name a config hash) whose folder holds no
+    checkpoint resumes from the one its unfinished MLflow run uploaded, if any (another host's run
+    folder). `checkpoint_every_s`: upload the resumable checkpoint that often (it is always
+    uploaded when a stop signal ends training early). `tracking_enabled=False` runs the same loop
+    with a null tracker (the overhead benchmark). User errors in the data or config (DataError,
+    ConfigError) are raised before any run is created.
     """
     t0 = time.monotonic()
     run_dir = Path(run_dir)
     apply_threads(cfg.train.threads)  # before the provenance tags record them
     datasets = build_datasets(data=cfg.data, model=cfg.model, seed=cfg.train.seed)
+    identity = {k: str(v) for k, v in (tags or {}).items() if k in (T.CONFIG_HASH, T.TRIAL_KEY, T.SEED)}
+    if tracking_enabled and T.CONFIG_HASH in identity:
+        fetch_if_missing(run_dir, experiment=experiment, identity=identity,
+                         data_digest=describe_dataset(cfg.data).digest)
     tracker = _open_tracker(cfg, run_dir=run_dir, experiment=experiment, run_name=run_name,
                             tags={**protocol_tags(cfg), **(tags or {})}, parent_run_id=parent_run_id,
                             enabled=tracking_enabled, device=device)
+    sync = CheckpointSync(tracker, every_s=checkpoint_every_s)
     try:
         result = train(cfg, datasets=datasets, run_dir=run_dir, tracker=tracker, epoch_callback=epoch_callback,
-                       quiet=quiet, device=device)
+                       quiet=quiet, device=device, step_callback=step_callback, checkpoint_hook=sync)
         final = evaluate_test_split(cfg, datasets=datasets, checkpoint=result.best_checkpoint,
                                     plots_dir=run_dir / "plots", device=device)
         # Metric names (the report reads them): pooled "test/recall@{1,5,10,15,20}", "test/max_f1",
@@ -129,6 +148,9 @@ def execute_run(
         tracker.terminate(status=stop.status)
         return RunOutcome(run_id=tracker.run_id, status=stop.status, metrics={}, error=None,
                           duration_s=time.monotonic() - t0)
+    except Preempted as stopped:
+        _mark_preempted(tracker, reason=stopped.reason, sync=sync, last=run_dir / "last.pt")
+        raise
     except KeyboardInterrupt:
         tracker.terminate(status="KILLED", error="interrupted (Ctrl-C)")
         raise
@@ -143,6 +165,31 @@ def execute_run(
         tracker.terminate(status="FAILED", error=message + "\n" + traceback.format_exc(limit=8))
         return RunOutcome(run_id=tracker.run_id, status="FAILED", metrics={}, error=message,
                           duration_s=time.monotonic() - t0)
+
+
+def _mark_preempted(tracker: tracking.RunTracker, *, reason: str, sync: CheckpointSync, last: Path) -> None:
+    """A run stopped by a signal stays resumable: KILLED (never FAILED or FINISHED), tagged with how
+    often and why, its checkpoint in the artifact store (sync's hook uploaded it; again if that failed)."""
+    if sync.uploads == 0 or not _uploaded_current(tracker, last):
+        sync.upload(last)
+    count = 1
+    info = tracking.get_run(tracker.run_id) if not isinstance(tracker, tracking.NullTracker) else None
+    if info is not None:
+        try:
+            count = int(info.tags.get(T.PREEMPTED, "0")) + 1
+        except ValueError:
+            count = 1
+    tracker.set_tags({T.PREEMPTED: str(count), T.PREEMPT_REASON: f"{reason} on {platform.node()}"})
+    tracker.terminate(status="KILLED", error=f"preempted: {reason}; resumes from its checkpoint")
+    log.info("run %s: %s; checkpoint saved, the run resumes where it stopped", tracker.run_id, reason)
+
+
+def _uploaded_current(tracker: tracking.RunTracker, last: Path) -> bool:
+    from orchestrator.checkpoint_sync import file_digest
+
+    info = tracking.get_run(tracker.run_id) if not isinstance(tracker, tracking.NullTracker) else None
+    tag = info.tags.get(T.LAST_CHECKPOINT, "") if info else ""
+    return last.is_file() and f"sha256={file_digest(last)} " in tag
 
 
 def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: str,
@@ -165,6 +212,7 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
     tracking.log_provenance(tracker, params=flatten_config(cfg), config_yaml=config_to_yaml(cfg),
                             config_hash=config_hash(cfg), device=numerics[T.DEVICE])
     tracker.set_tags(numerics)  # threads, BLAS pools, device, precision: what the numbers depend on
+    tracker.set_tags({T.CUDA_VISIBLE: os.environ.get("CUDA_VISIBLE_DEVICES", "-") or "-"})
     return tracker
 
 
@@ -203,7 +251,7 @@ class FinalTest:
 def evaluate_test_split(cfg: RunConfig, *, datasets: Any, checkpoint: Path, plots_dir: Path, device: str | None = None
               ) -> FinalTest:
     """The test split evaluated once, from the selected checkpoint (best.pt), and its diagnostic plots."""
-    from models.i2ploc import build_model  # torch: loaded by train anyway
+    from orchestrator.weights import build_model  # torch: loaded by train anyway
 
     dev = resolve_device(device)
     best = load_weights(checkpoint)
@@ -305,7 +353,7 @@ def evaluate_checkpoint(
     `i2ploc.evaluated_run` = the training run's id, so the two stay linked.
     """
 
-    from models.i2ploc import build_model
+    from orchestrator.weights import build_model
 
     if (checkpoint is None) == (train_run_id is None):
         raise UserError("give exactly one of --run-id and --checkpoint")

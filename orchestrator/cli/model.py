@@ -83,9 +83,10 @@ def summary(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout instead of a table.")] = False,
 ) -> None:
     """Parameter counts (trainable / total) per module, tokens per tower and descriptor size."""
-    from models.i2ploc import build_model, model_summary
+    from models.i2ploc import model_summary
     from models.image_tower import CheckpointError
     from orchestrator.config import parse_set_options, resolve_config
+    from orchestrator.weights import build_model
 
     cfg = resolve_config(preset=preset.value, overrides=parse_set_options(set_ or []))
     try:

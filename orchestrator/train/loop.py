@@ -5,8 +5,15 @@ null tracker) and returns the selected checkpoint's validation metrics. It valid
 training (epoch 0 = the untrained model) and after every epoch and keeps the best checkpoint by
 a validation metric; the test split is not touched here (the runner evaluates it once, from
 best.pt). Checkpoints are written atomically every epoch; when `run_dir/last.pt` exists the loop
-continues from it and, at an epoch boundary, reproduces the uninterrupted run exactly (same
-batches, same RNG draws).
+continues from it and reproduces the uninterrupted run exactly (same batches, same RNG draws).
+
+A stop requested by a signal (orchestrator.train.stop) is honoured after the current optimiser
+step: the loop writes a checkpoint of that exact point (the epoch in progress, how many of its
+batches are done, the epoch's running loss sums, every RNG state) and raises `Preempted`. Resuming
+from it skips the batches already trained (without reading them) and continues the same epoch:
+with `data.workers: 0` the result is bit-identical to the uninterrupted run; with loader worker
+processes the training items' random draws (subsample pool, augmentation) come from the workers'
+own streams, which restart, so the order is identical and the draws are not.
 """
 
 from __future__ import annotations
@@ -30,17 +37,19 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from models.i2ploc import SaliencyI2PLoc, build_model
+from models.i2ploc import SaliencyI2PLoc
 from models.losses import I2PLoss, build_loss
 from orchestrator.config import RunConfig, config_hash
 from orchestrator.log import console
 from orchestrator.tracking import NullTracker, RunTracker
+from orchestrator.train import stop
 from orchestrator.train.checkpoint import (
     CHECKPOINT_FORMAT,
-    load_checkpoint,
+    load_resumable,
     load_weights,
     rng_state,
     save_atomic,
+    save_resumable,
     seed_everything,
     set_rng_state,
 )
@@ -48,12 +57,17 @@ from orchestrator.train.encode import evaluate_model, make_loader, prefixed
 from orchestrator.train.numerics import apply_threads
 from orchestrator.train.optim import GroupSpec, Optimizers, build_optimizer, scheduled_lr
 from orchestrator.train.precision import TrainForward, resolve_device, resolve_precision
+from orchestrator.weights import build_model
 
 log = logging.getLogger(__name__)
 
 LOSS_TERMS = ("total", "infonce", "euc", "hyp", "angle")
 
 EpochCallback = Callable[[int, Mapping[str, float]], None]
+# After every optimiser step: (epoch, micro-batches done in it, micro-batches per epoch).
+StepCallback = Callable[[int, int, int], None]
+# After every resumable checkpoint written: (its path, True when it is written because of a stop).
+CheckpointHook = Callable[[Path, bool], None]
 
 
 class TrainingDiverged(RuntimeError):
@@ -100,15 +114,18 @@ def train(
     epoch_callback: EpochCallback | None = None,
     quiet: bool = True,
     device: str | None = None,
+    step_callback: StepCallback | None = None,
+    checkpoint_hook: CheckpointHook | None = None,
 ) -> TrainResult:
-    """Train one run; resumes from run_dir/last.pt when it exists. Raises TrainingDiverged on NaN/inf."""
+    """Train one run; resumes from run_dir/last.pt when it exists. Raises TrainingDiverged on NaN/inf,
+    and `stop.Preempted` after checkpointing when a stop was requested (see the module docstring)."""
     tracker = tracker or NullTracker()
     apply_threads(cfg.train.threads)
     dev = resolve_device(device)
     precision = resolve_precision(cfg.train.precision, device=dev)
     tc = cfg.train
     run_dir.mkdir(parents=True, exist_ok=True)
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    best_path = run_dir / "best.pt"
     select_key = f"val/{cfg.eval.select_metric}"
 
     seed_everything(tc.seed)
@@ -126,8 +143,9 @@ def train(
     best_metric, best_epoch = -math.inf, 0
     history: list[dict[str, float]] = []
     elapsed_before = 0.0
-    if last_path.is_file():
-        ckpt = load_checkpoint(last_path)
+    partial: dict[str, Any] | None = None  # the epoch a stop interrupted: where in it to go on
+    ckpt = load_resumable(run_dir)
+    if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         loss_fn.load_state_dict(ckpt["loss"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -136,16 +154,27 @@ def train(
         history = [dict(h) for h in ckpt["history"]]
         elapsed_before = float(ckpt.get("elapsed_s", 0.0))
         set_rng_state(ckpt["rng"])
-        log.info("resuming from %s at epoch %d (step %d)", last_path, start_epoch, step)
+        partial = dict(ckpt["partial"]) if ckpt.get("partial") else None
+        where = f" inside epoch {partial['epoch']} after {partial['batches']} batches" if partial else ""
+        log.info("resuming from %s at epoch %d%s (step %d)", run_dir / "last.pt", start_epoch, where, step)
+    stop_hook = checkpoint_hook or (lambda path, stopping: None)
 
-    def checkpoint(epoch: int) -> dict[str, Any]:
+    def checkpoint(epoch: int, *, in_epoch: dict[str, Any] | None = None) -> dict[str, Any]:
         return {
             "format": CHECKPOINT_FORMAT, "config": cfg.model_dump(mode="json"), "config_hash": config_hash(cfg),
             "model": model.state_dict(), "loss": loss_fn.state_dict(), "optimizer": optimizer.state_dict(),
             "schedule": {"step": step, "steps_per_epoch": steps_per_epoch, "total_steps": total_steps},
             "epoch": epoch, "rng": rng_state(), "best_metric": best_metric, "best_epoch": best_epoch,
             "history": history, "mlflow_run_id": tracker.run_id, "elapsed_s": elapsed_before + time.monotonic() - t0,
+            "partial": in_epoch,
         }
+
+    def save_and_maybe_stop(epoch: int, *, in_epoch: dict[str, Any] | None = None, where: str) -> None:
+        """The resumable checkpoint; then, if a stop was requested, Preempted."""
+        path = save_resumable(checkpoint(epoch, in_epoch=in_epoch), run_dir)
+        stopping = stop.requested() is not None
+        stop_hook(path, stopping)
+        stop.check(where)
 
     def validate(epoch: int) -> dict[str, float]:
         nonlocal best_metric, best_epoch
@@ -175,7 +204,9 @@ def train(
             _epoch_line(0, metrics, quiet=quiet)
             if epoch_callback:
                 epoch_callback(0, metrics)
-            save_atomic(checkpoint(0), last_path)
+            save_and_maybe_stop(0, where="after validating the untrained model")
+        elif partial is None:
+            stop.check("before the next epoch")  # a stop that came while a resumed run was loading
         last_epoch_s = 0.0
         for epoch in range(start_epoch + 1, tc.epochs + 1):
             # The budget is kept, not just noticed: an epoch that would end past it (judged by the
@@ -186,24 +217,34 @@ def train(
                 log.info("time budget of %.1f min reached: stopping after epoch %d", tc.max_minutes, epoch - 1)
                 break
             t_epoch = time.monotonic()
-            step = _train_epoch(
+            carry = partial if partial is not None and int(partial["epoch"]) == epoch else None
+            partial = None
+
+            def on_stop(state: dict[str, Any], epoch: int = epoch, t_epoch: float = t_epoch) -> None:
+                # after an optimiser step of this epoch, with a stop requested: checkpoint here, then stop
+                state = {**state, "train_s": float(state.get("train_s", 0.0)) + time.monotonic() - t_epoch}
+                save_and_maybe_stop(epoch - 1, in_epoch=state, where=f"epoch {epoch}, batch {state['batches']}")
+
+            step, epoch_loss = _train_epoch(
                 model=model, loss_fn=loss_fn, optimizer=optimizer, specs=specs, cfg=cfg, train_set=train_set,
                 epoch=epoch, step=step, n_batches=n_batches, warmup_steps=warmup_steps, total_steps=total_steps,
-                device=dev, forward=forward, tracker=tracker, progress=progress,
+                device=dev, forward=forward, tracker=tracker, progress=progress, carry=carry, on_stop=on_stop,
+                step_callback=step_callback,
             )
-            train_time = time.monotonic() - t_epoch
+            train_time = time.monotonic() - t_epoch + (float(carry.get("train_s", 0.0)) if carry else 0.0)
             metrics = validate(epoch)
             tracker.log_metrics({**metrics, "train/epoch_time_s": train_time,
                                  "train/eval_time_s": time.monotonic() - t_epoch - train_time}, step=epoch)
             tracker.flush()
             progress.update(epoch_task, completed=epoch, info=f"{select_key} {metrics[select_key]:.3f}")
             _epoch_line(epoch, metrics, quiet=quiet)
-            save_atomic(checkpoint(epoch), last_path)
             last_epoch_s = time.monotonic() - t_epoch
             if epoch_callback:
-                epoch_callback(epoch, metrics)
+                epoch_callback(epoch, {**metrics, "train/epoch_loss": epoch_loss})
+            save_and_maybe_stop(epoch, where=f"after epoch {epoch}")
 
-    epochs_done = int(load_checkpoint(last_path)["epoch"])
+    final_ckpt = load_resumable(run_dir)
+    epochs_done = int(final_ckpt["epoch"]) if final_ckpt else tc.epochs
     best = load_weights(best_path)
     final = {**dict(best["metrics"]), "best_epoch": float(best_epoch)}
     return TrainResult(metrics=final, best_epoch=best_epoch, epochs_done=epochs_done, best_checkpoint=best_path,
@@ -232,22 +273,30 @@ def _train_epoch(
     *, model: SaliencyI2PLoc, loss_fn: I2PLoss, optimizer: Optimizers, specs: list[GroupSpec],
     cfg: RunConfig, train_set: Any, epoch: int, step: int, n_batches: int, warmup_steps: int, total_steps: int,
     device: torch.device, forward: TrainForward, tracker: RunTracker, progress: Progress,
-) -> int:
+    carry: Mapping[str, Any] | None = None, on_stop: Callable[[dict[str, Any]], None] | None = None,
+    step_callback: StepCallback | None = None,
+) -> tuple[int, float]:
+    """One epoch; returns (optimiser steps so far, the epoch's mean loss). `carry`: the state a stop
+    saved in this epoch (batches done, loss sums): those batches are skipped, the sums go on."""
     tc = cfg.train
     model.train()
     # The order of epoch e depends only on (seed, e): resuming at an epoch boundary sees the same batches.
     if hasattr(train_set, "set_epoch"):
         train_set.set_epoch(epoch)  # triplet tuples: drawn afresh each epoch, as a function of (seed, epoch)
     loss_terms = getattr(loss_fn, "terms", LOSS_TERMS)
+    done = int(carry["batches"]) if carry else 0
     loader = make_loader(train_set, batch_size=tc.batch_size, shuffle=True, seed=tc.seed * 100_003 + epoch,
-                     workers=cfg.data.workers, drop_last=True)
-    task = progress.add_task(f"epoch {epoch}", total=n_batches, info="")
+                         workers=cfg.data.workers, drop_last=True, skip=done * tc.batch_size)
+    task = progress.add_task(f"epoch {epoch}", total=n_batches, info="", completed=done)
     sums = dict.fromkeys(loss_terms, 0.0)
     seen = skipped = 0
+    if carry:
+        sums.update({k: float(v) for k, v in carry["sums"].items()})
+        seen, skipped = int(carry["seen"]), int(carry["skipped"])
     t_log = t_start = time.monotonic()
     samples_since = 0
     optimizer.zero_grad(set_to_none=True)
-    for i, batch in enumerate(loader):
+    for i, batch in enumerate(loader, start=done):
         in_step = i % tc.grad_accum
         if in_step == 0:
             for group, spec in zip(optimizer.param_groups, specs, strict=True):
@@ -287,6 +336,12 @@ def _train_epoch(
                     metrics["train/temperature"] = float(loss_fn.temperature)
                 tracker.log_metrics(metrics, step=step)
                 t_log, samples_since = now, 0
+            if step_callback is not None:
+                step_callback(epoch, i + 1, n_batches)
+            if on_stop is not None and stop.requested() is not None and not last_in_epoch:
+                # A stop between two optimiser steps: nothing is half-done (no accumulated gradient).
+                progress.remove_task(task)
+                on_stop({"epoch": epoch, "batches": i + 1, "sums": dict(sums), "seen": seen, "skipped": skipped})
         rate_now = seen / max(time.monotonic() - t_start, 1e-9)
         progress.update(task, advance=1, info=f"loss {sums['total'] / max(seen, 1):.4f}  {rate_now:.1f} samples/s")
         if last_in_epoch:
@@ -298,4 +353,4 @@ def _train_epoch(
         if skipped:
             log.warning("epoch %d: %d bad training sample(s) skipped (data.on_bad_sample=skip)", epoch, skipped)
     tracker.log_metrics(epoch_metrics, step=step)
-    return step
+    return step, epoch_metrics["train/epoch_loss"]

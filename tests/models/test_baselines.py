@@ -10,16 +10,18 @@ import timm
 import torch
 import torchvision
 
-from models.ae_spherical import SEAttention, SphereResNet, ae_spherical_towers
+from models.ae_spherical import SphereResNet, ae_spherical_towers
 from models.baseline_losses import AETripletLoss, ClipSoftLoss, ae_triplet_loss, clip_soft_loss, triplet_term
 from models.config import MODEL_PRESETS, LossConfig, ModelConfig
 from models.i2ploc import SaliencyI2PLoc, build_model, model_summary
 from models.image_tower import CheckpointError
 from models.lip_loc import lip_loc_towers
 from models.losses import I2PLoss, build_loss, infonce
+from models.netvlad import SEAttention
 from models.pointnetvlad import STN, PointNetFeatures
+from models.range_image import lidar_input
+from orchestrator import weights
 from orchestrator.config import resolve_config
-from orchestrator.data.range_image import lidar_input
 from orchestrator.train.loop import train_items
 
 TINY_AE = dict(image_size=(64, 128), image_widths=(8, 16, 32, 64), point_widths=(16, 16, 16, 32, 128),
@@ -330,13 +332,13 @@ def test_pretrained_goes_to_the_family_encoders(tmp_path) -> None:
     torch.save(timm.create_model("resnet18", pretrained=False).state_dict(), path)
     cfg = ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "lip_loc", "image_size": (32, 32),
                          "pretrained": str(path)})
-    model = build_model(cfg)
+    model = weights.build_model(cfg)
     ref = torch.load(path, weights_only=True)["conv1.weight"]
     for tower in (model.image_tower, model.point_tower):
         torch.testing.assert_close(tower.backbone.conv1.weight, ref)
     # a ResNet-18 is not a SphereResNet of the tiny widths: strict loading names the problem
     with pytest.raises(CheckpointError, match="wrong shapes"):
-        build_model(ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "ae_spherical", "pretrained": str(path)}))
+        weights.build_model(ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "ae_spherical", "pretrained": str(path)}))
 
 
 def test_loss_kind_and_triplet_fields_switch_the_loss() -> None:

@@ -11,6 +11,7 @@ from models.config import MODEL_PRESETS, ModelConfig
 from models.i2ploc import SaliencyI2PLoc, build_model, model_summary
 from models.saliency import TowerOutput, saliency_weights
 from models.transformer import code_proxy_scores
+from orchestrator import weights
 from orchestrator.data.grouping import group_batch
 
 TINY = MODEL_PRESETS["tiny"]
@@ -209,7 +210,7 @@ def test_every_model_field_has_a_switch_case() -> None:
 @functools.lru_cache(maxsize=4)  # the base configs repeat across cases; outputs are only read
 def _fingerprint(cfg: ModelConfig) -> dict[str, Any]:
     torch.manual_seed(0)
-    model = build_model(cfg)
+    model = weights.build_model(cfg)  # reads `pretrained` (the one case that sets it)
     img, pc = _step(model, cfg)
     outputs = {}
     for tower, out in (("img", img), ("pc", pc)):

@@ -9,9 +9,9 @@ import torch
 import torch.nn.functional as F
 
 from models.config import ModelConfig
-from models.i2ploc import build_model
-from models.image_tower import CheckpointError, ImageTower, read_checkpoint
+from models.image_tower import CheckpointError, ImageTower
 from models.transformer import block_with_attention
+from orchestrator.weights import build_model, read_checkpoint
 
 TINY = dict(image_size=(32, 64), patch_size=8, dim=32, depth=3, heads=2, mlp_ratio=2.0, pool_grid=None,
             scores="none", score_heads="mean", score_weighting="normalized", aggregate_cls=False, token_l2=False,

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from orchestrator.data.range_image import (
+from models.range_image import (
     EMPTY_VALUE,
     HEIGHT,
     IMAGENET_MEAN,
