@@ -145,6 +145,51 @@ def work(name: NameArg, storage: Annotated[str, typer.Option("--storage", help="
     launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="work", set_=set_)
 
 
+@app.command("submit")
+def submit(
+    name: NameArg,
+    storage: Annotated[str | None, typer.Option("--storage", help="The queue the tasks share: "
+                                                "postgresql://user@host/db (required).")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, help="Array tasks, one worker each.")] = 1,
+    partition: Annotated[str | None, typer.Option("--partition", help="Slurm partition.")] = None,
+    gpus_per_worker: Annotated[int, typer.Option("--gpus-per-worker", min=0, help="GPUs per task.")] = 0,
+    cpus_per_worker: Annotated[int | None, typer.Option("--cpus-per-worker", min=1, help="CPUs per task.")] = None,
+    time_limit: Annotated[str | None, typer.Option("--time", help="Time limit per task (HH:MM:SS); a task "
+                                                   "near it checkpoints and requeues itself.")] = None,
+    max_parallel: Annotated[int | None, typer.Option("--max-parallel", min=1,
+                                                     help="Tasks running at once (the array's %K).")] = None,
+    warn_before: Annotated[int, typer.Option("--warn-before", min=1, help="Seconds before the time limit "
+                                             "that Slurm sends the warning signal (USR1).")] = 120,
+    sbatch_arg: Annotated[list[str] | None, typer.Option("--sbatch-arg", help="An extra sbatch option for the "
+                                                         "script, e.g. --sbatch-arg=--mem=16G (repeatable).")] = None,
+    set_: SetOpt = None,
+    runs_dir: Annotated[str | None, typer.Option("--runs-dir", help="Run folders on the node; $VARS expand "
+                                                 "there, e.g. '$TMPDIR/i2ploc' (default: mlruns/checkpoints).")] = None,
+    checkpoint_every: Annotated[float | None, typer.Option(
+        "--checkpoint-every", help="Minutes between checkpoint uploads to MLflow (default: study work's).")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the sbatch script; submit nothing.")] = False,
+) -> None:
+    """Submit the study's workers as one Slurm job array (each task runs `i2ploc study work`)."""
+    from orchestrator import slurm
+    from orchestrator.uri import tracking_uri
+
+    s = load_checked(name, set_=set_)  # a bad study file or --set fails here, not in every task
+    spec = slurm.make_spec(study=name, study_name=s.name, storage=storage, workers=workers,
+                           max_parallel=max_parallel, partition=partition, gpus_per_worker=gpus_per_worker,
+                           cpus_per_worker=cpus_per_worker, time_limit=time_limit, warn_before_s=warn_before,
+                           sbatch_args=sbatch_arg, set_=set_, runs_dir=runs_dir, checkpoint_every=checkpoint_every,
+                           tracking_uri=tracking_uri())
+    done = slurm.submit(spec, dry_run=dry_run)
+    if done.job_id is None:
+        typer.echo(done.script, nl=False)
+        console.print("(dry run: nothing submitted, nothing written)", markup=False)
+        return
+    stdout_console.print(f"submitted Slurm job {done.job_id}: {workers} task(s) of `i2ploc study work {s.name}` "
+                         f"(script {done.script_path})", markup=False, highlight=False, soft_wrap=True)
+    for line in slurm.follow_hints(spec, done.job_id):
+        stdout_console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+
 def run_command(name: str, *, set_: list[str] | None = None) -> str:
     """The `i2ploc study run` command (shell-quoted) that makes or resumes the runs of NAME with these --set."""
     return shlex.join(["i2ploc", "study", "run", name, *(a for x in set_ or [] for a in ("--set", x))])
