@@ -11,10 +11,18 @@ import hashlib
 import json
 import re
 from collections.abc import Iterable, Mapping
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from models.config import LOSS_PRESETS, MODEL_PRESETS, LossConfig, ModelConfig
 from orchestrator.errors import ConfigError
@@ -26,7 +34,29 @@ PresetName = Literal["paper", "small", "tiny"]
 PRESETS: tuple[str, ...] = ("paper", "small", "tiny")
 
 
-class DataConfig(Strict):
+def _takes_bool(annotation: Any) -> bool:
+    return annotation is bool or any(_takes_bool(arg) for arg in get_args(annotation))
+
+
+class Section(Strict):
+    """A section of RunConfig whose numbers are real values: finite (a YAML `.inf` / `.nan` from a
+    study file or `--set` is an error, not a learning rate) and never true/false (pydantic would read
+    `true` as 1 epoch, seed 1, ...). Ranges are the fields' own bounds."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        items = value if isinstance(value, list | tuple) else (value,)
+        name = info.field_name
+        if name is not None and any(isinstance(v, bool) for v in items) \
+                and not _takes_bool(cls.model_fields[name].annotation):
+            raise ValueError("expected a number, not true/false")
+        return value
+
+
+class DataConfig(Section):
     path: str = "data/synth"  # a prepared dataset (`i2ploc data prepare` / `i2ploc data synth`)
     num_points: int = Field(20480, ge=1)  # [code] points sampled per submap before grouping
     augment_yaw: bool = False  # same random yaw for panorama (roll) and points (rotation about z)
@@ -51,16 +81,16 @@ class DataConfig(Strict):
     on_bad_sample: Literal["fail", "skip"] = "fail"
 
 
-class TrainConfig(Strict):
+class TrainConfig(Section):
     epochs: int = Field(100, ge=0)
     batch_size: int = Field(4, ge=2)  # InfoNCE negatives stay within one micro-batch
     grad_accum: int = Field(64, ge=1)
     optimizer: Literal["sgd", "adam", "adamw"] = "sgd"  # the image side's (everything's while point_optimizer=shared)
     momentum: float = Field(0.9, ge=0, lt=1)  # [code] 0.999; SGD only, as dampening
     dampening: float = Field(0.0, ge=0, le=1)  # SGD: AE-Spherical's 0.8
-    lr_image: float = Field(1e-4, ge=0)
-    lr_point: float = Field(1e-5, ge=0)
-    lr_aggregator: float = Field(5e-4, ge=0)
+    lr_image: float = Field(1e-4, gt=0)  # a side that must not learn is frozen in the model, not by lr 0
+    lr_point: float = Field(1e-5, gt=0)
+    lr_aggregator: float = Field(5e-4, gt=0)
     weight_decay: float = Field(1e-3, ge=0)
     weight_decay_aggregator: float = Field(1e-3, ge=0)  # [code] 5e-4 by accident
     warmup_epochs: int = Field(3, ge=0)
@@ -101,9 +131,9 @@ class TrainConfig(Strict):
         return self
 
 
-class EvalConfig(Strict):
+class EvalConfig(Section):
     positive_radius: float = Field(20.0, gt=0)  # metres, planar, inclusive
-    recall_at: tuple[int, ...] = (1, 5, 10, 15, 20)
+    recall_at: tuple[Annotated[int, Field(ge=1)], ...] = (1, 5, 10, 15, 20)
     no_positive: Literal["exclude", "fail"] = "exclude"  # queries without positive: excluded / failures
     # max F1: the paper's definition (top-1 judged alone, accept when similarity > threshold) or the
     # place-recognition convention (a rejected query with any positive is a miss); orchestrator/evaluate.py
@@ -113,6 +143,13 @@ class EvalConfig(Strict):
     # All per-run diagnostic PNGs (saliency, clusters, retrieval examples, t-SNE) at the end of a run;
     # false keeps only those drawn from the descriptors (PR, Recall@N, similarity matrix).
     diagnostics: bool = True
+
+    @field_validator("recall_at")
+    @classmethod
+    def _some_recall(cls, ns: tuple[int, ...]) -> tuple[int, ...]:
+        if not ns:
+            raise ValueError("needs at least one N (Recall@N is the protocol's metric)")
+        return ns
 
 
 class RunConfig(Strict):

@@ -92,8 +92,10 @@ def open_storage(
     purpose: Purpose = "queue",
 ) -> QueueStorage:
     """The storage a study's queue (or tuning) lives in; one-line StorageError for a bad or unreachable URL."""
-    if url is None or not url.strip():
+    if url is None:
         return _journal(default_journal_path(study, root=queue_dir, purpose=purpose), grace_s=grace_s)
+    if not url.strip():  # an unset shell variable, not a choice: never silently the local journal
+        raise StorageError(f"--storage {url!r}: empty; leave --storage out for the local journal file")
     url = url.strip()
     parts = urlsplit(url)
     scheme = parts.scheme.lower()

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, StrictInt, ValidationError, field_validator, model_validator
 
 from orchestrator.errors import ConfigError
 from orchestrator.schema import Strict, format_validation_error
@@ -86,7 +86,7 @@ class TuneSpec(Strict):
     sampler: Literal["tpe", "random"] = "tpe"
     sampler_seed: int = 0  # seeds the sampler so a tuning session is reproducible
     pruner: Literal["median", "successive_halving", "hyperband", "none"] = "median"
-    seeds: list[int] = Field(default_factory=lambda: [1000], min_length=1)  # training seeds while tuning
+    seeds: list[StrictInt] = Field(default_factory=lambda: [1000], min_length=1)  # training seeds while tuning
     rows: list[str] | None = None  # rows to tune (None: every row)
 
     @model_validator(mode="after")
@@ -112,7 +112,7 @@ class StudySpec(Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     description: str = ""
     base: dict[str, Any] = Field(default_factory=dict)  # preset + sections or dotted keys
-    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    seeds: list[StrictInt] = Field(default_factory=lambda: [0], min_length=1)  # StrictInt: `true` is no seed
     baseline: str | None = None  # a row name; deltas and significance tests are against it
     rows: dict[str, dict[str, Any]] | None = None  # row name -> overrides (dotted keys or sections)
     grid: dict[str, list[Any]] | None = None  # dotted key -> values; crossed with the rows

@@ -321,3 +321,40 @@ def test_prepared_fixture_passes_the_checks(prepared: Path) -> None:
 
     assert check_dataset(prepared) == []
     assert np.fromfile(prepared / "s_train" / "submaps" / "0000.bin", dtype=np.float32).size == 256 * 4
+
+
+# ------------------------------------------------------------------ value ranges (issue 22 item 6)
+# Values that parse but mean nothing: caught at validation, one line, exit 2, before anything is
+# written (a run never starts to fail later on a NaN learning rate, 1 epoch read from `true`, ...).
+VALUE_CASES = [
+    Case("train-lr-infinite", ("train", "--data", "{data}", "--set", "train.lr_image=.inf"),
+         "train.lr_image: Input should be a finite number"),
+    Case("train-lr-nan", ("train", "--data", "{data}", "--set", "train.lr_point=.nan"),
+         "train.lr_point: Input should be a finite number"),
+    Case("train-lr-zero", ("train", "--data", "{data}", "--set", "train.lr_aggregator=0"),
+         "train.lr_aggregator: Input should be greater than 0"),
+    Case("train-epochs-true", ("train", "--data", "{data}", "--set", "train.epochs=true"),
+         "train.epochs: expected a number, not true/false"),
+    Case("train-batch-size-zero", ("train", "--data", "{data}", "--set", "eval.batch_size=0"),
+         "eval.batch_size: Input should be greater than or equal to 1"),
+    Case("train-workers-negative", ("train", "--data", "{data}", "--set", "data.workers=-1"),
+         "data.workers: Input should be greater than or equal to 0"),
+    Case("train-radius-infinite", ("train", "--data", "{data}", "--set", "eval.positive_radius=.inf"),
+         "eval.positive_radius: Input should be a finite number"),
+    Case("train-recall-at-zero", ("train", "--data", "{data}", "--set", "eval.recall_at=[0, 5]"),
+         "eval.recall_at.0: Input should be greater than or equal to 1"),
+    Case("train-recall-at-empty", ("train", "--data", "{data}", "--set", "eval.recall_at=[]"),
+         "eval.recall_at: needs at least one N"),
+    Case("study-seed-true", ("study", "plan", "cat"), "seeds.0: Input should be a valid integer",
+         _study(STUDY_OK.format(data="{data}", batch=2).replace("seeds: [0]", "seeds: [true]"))),
+    Case("study-row-max-minutes-nan", ("study", "run", "cat"), "train.max_minutes: Input should be a finite number",
+         _study(STUDY_OK.format(data="{data}", batch=2).replace("b: {model.saliency: false}",
+                                                                "b: {train.max_minutes: .nan}"))),
+    Case("study-run-empty-storage", ("study", "run", "cat", "--storage", ""), "--storage '': empty", _study_ok()),
+    Case("study-plan-empty-storage", ("study", "plan", "cat", "--storage", ""), "--storage '': empty", _study_ok()),
+]
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, id=c.id, marks=c.marks) for c in VALUE_CASES])
+def test_bad_value_gives_one_line_and_writes_nothing(case: Case, project: Path, prepared: Path, tmp_path: Path) -> None:
+    test_bad_input_gives_one_line_and_writes_nothing(case, project, prepared, tmp_path)

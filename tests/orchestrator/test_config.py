@@ -114,3 +114,31 @@ def test_speed_switches_enter_the_hash_only_when_set(monkeypatch: pytest.MonkeyP
         assert config_hash(resolve_config(preset="tiny", overrides={key: value})) != h, key
         section, name = key.split(".")
         assert seen[-1][section][name] == value
+
+
+@pytest.mark.parametrize(("key", "value", "needle"), [
+    ("train.lr_image", float("inf"), "train.lr_image: Input should be a finite number"),
+    ("train.weight_decay", float("nan"), "train.weight_decay: Input should be a finite number"),
+    ("train.lr_point", 0, "train.lr_point: Input should be greater than 0"),
+    ("train.epochs", True, "train.epochs: expected a number, not true/false"),
+    ("train.seed", False, "train.seed: expected a number, not true/false"),
+    ("data.num_points", True, "data.num_points: expected a number, not true/false"),
+    ("eval.recall_at", [1, True], "eval.recall_at: expected a number, not true/false"),
+    ("eval.recall_at", [0], "eval.recall_at.0: Input should be greater than or equal to 1"),
+    ("eval.recall_at", [], "eval.recall_at: needs at least one N"),
+    ("eval.positive_radius", float("-inf"), "eval.positive_radius: Input should be a finite number"),
+    ("train.max_minutes", float("inf"), "train.max_minutes: Input should be a finite number"),
+])
+def test_numbers_are_finite_in_range_and_never_booleans(key: str, value: object, needle: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        resolve_config(preset="tiny", overrides={key: value})
+    assert needle in str(err.value)
+
+
+def test_switches_still_take_booleans_and_numbers_keep_their_hash() -> None:
+    cfg = resolve_config(preset="tiny", overrides={"data.augment_yaw": True, "eval.diagnostics": False,
+                                                   "train.compile": True, "train.lr_image": 1})
+    assert cfg.data.augment_yaw is True and cfg.train.lr_image == 1.0
+    same = resolve_config(preset="tiny", overrides={"train.lr_image": 1.0, "data.augment_yaw": True,
+                                                    "eval.diagnostics": False, "train.compile": True})
+    assert config_hash(cfg) == config_hash(same)
