@@ -41,7 +41,14 @@ from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT  # noqa: E402
 
 from orchestrator import tags as T  # noqa: E402
 from orchestrator.errors import UserError  # noqa: E402
-from orchestrator.uri import artifact_root, sqlite_path, tracking_uri  # noqa: E402
+from orchestrator.uri import (  # noqa: E402
+    SQLITE_PREFIX,
+    artifact_root,
+    check_tracking_uri,
+    is_remote,
+    sqlite_path,
+    tracking_uri,
+)
 
 log = logging.getLogger(__name__)
 
@@ -79,14 +86,219 @@ def store_missing(uri: str | None = None) -> bool:
 
 
 def client(uri: str | None = None) -> MlflowClient:
-    """One client per store (the SQLite schema check on first use takes a second or two)."""
+    """One client per store (the SQLite schema check on first use takes a second or two).
+
+    Before the first use of a store: its URI must be one MLflow opens, a server must answer within
+    seconds (check_reachable), and a local SQLite store is created atomically or found whole
+    (ensure_store). Each failure is a UserError naming the store, never MLflow's retries or traceback.
+    """
     uri = uri or tracking_uri()
     if uri not in _clients:
+        check_tracking_uri(uri)
+        if is_remote(uri):
+            check_reachable(uri)
         root = artifact_root(uri)
         if root is not None:
             root.parent.mkdir(parents=True, exist_ok=True)
+        ensure_store(uri)
         _clients[uri] = MlflowClient(tracking_uri=uri)
     return _clients[uri]
+
+
+# ---------------------------------------------------------------- the store itself
+# MLflow creates a new SQLite store by running every schema migration in place (several seconds
+# on a slow disk). A kill -9 in that window used to leave a file that every later command failed
+# on. Here the schema is built in a temporary file beside the store and linked into place only
+# once complete: the store's name either does not exist or names a whole store.
+
+PROBE_TIMEOUT_S = 5.0  # a tracking server that does not accept a connection within this is "unreachable"
+_CREATING = ".creating-"  # temporary stores: .<db name>.creating-<pid>
+
+
+def check_reachable(uri: str, *, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """UserError unless the tracking server at `uri` answers HTTP within `timeout_s`.
+
+    MLflow's own client retries a refused connection with backoff for minutes
+    (MLFLOW_HTTP_REQUEST_MAX_RETRIES, MLFLOW_HTTP_REQUEST_TIMEOUT); one short probe first tells a
+    wrong address at once. Any HTTP answer (even 401 or 404: a proxy, an auth layer) counts as reachable.
+    """
+    import urllib.error
+    import urllib.request
+
+    url = uri.rstrip("/") + "/health"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout_s):  # noqa: S310 (http(s) only: is_remote)
+            return
+    except urllib.error.HTTPError:
+        return
+    except (urllib.error.URLError, OSError, ValueError) as err:
+        reason = getattr(err, "reason", err)
+        text = getattr(reason, "strerror", None) or str(reason) or type(reason).__name__
+        raise UserError(f"tracking server {uri} (MLFLOW_TRACKING_URI) does not answer within {timeout_s:.0f} s "
+                        f"({text}): start it, or unset MLFLOW_TRACKING_URI to use the local store") from None
+
+
+def ensure_store(uri: str) -> None:
+    """A local SQLite store is created whole (see above) when missing, else checked for a broken schema."""
+    db = sqlite_path(uri)
+    if db is None:
+        return
+    _remove_stale_stores(db)
+    if db.exists() and _tables(db):
+        check_store(db)
+        return
+    _create_store(db, replace=db.exists())  # missing, or an empty file (a kill before the first table)
+
+
+def check_store(db: Path) -> None:
+    """UserError (one line, with the way out) for a SQLite store whose schema is not whole: half-created
+    by a process killed during MLflow's migrations (by MLflow itself or an older i2ploc), or older."""
+    tables = _tables(db)
+    version = _schema_version(db) if "alembic_version" in tables else None
+    partial = any(t.startswith("_alembic_tmp_") for t in tables)
+    head = schema_head()
+    if version == head and not partial:
+        return
+    runs = _count_runs(db) if "runs" in tables else 0
+    found = f"schema version {version or 'none'}, MLflow {metadata.version('mlflow')} needs {head}"
+    if runs == 0:
+        raise UserError(f"tracking store {db} is half-created ({found}; a process was killed while MLflow "
+                        f"created it) and holds no runs: delete it (rm {db}) and run the command again")
+    raise UserError(f"tracking store {db} has an incomplete or older schema ({found}; {runs} runs): back it up, "
+                    f"then run `mlflow db upgrade {SQLITE_PREFIX}{db.resolve()}`")
+
+
+@functools.cache
+def schema_head() -> str:
+    """The newest schema revision of the installed MLflow, read from its migration scripts (alembic's own
+    lookup costs half a second per command)."""
+    import mlflow.store.db_migrations as migrations
+
+    revisions: set[str] = set()
+    parents: set[str] = set()
+    for script in (Path(migrations.__file__).parent / "versions").glob("*.py"):
+        text = script.read_text(encoding="utf-8")
+        rev = re.search(r"^revision\s*=\s*['\"]([0-9a-f]+)['\"]", text, re.M)
+        down = re.search(r"^down_revision\s*=\s*(.+)$", text, re.M)
+        if rev:
+            revisions.add(rev.group(1))
+        if down:
+            parents.update(re.findall(r"['\"]([0-9a-f]+)['\"]", down.group(1)))
+    heads = revisions - parents
+    if len(heads) == 1:
+        return heads.pop()
+    from mlflow.store.db.utils import _get_latest_schema_revision  # the scripts' layout changed: ask alembic
+
+    return _get_latest_schema_revision()
+
+
+def _sqlite(db: Path) -> Any:
+    import sqlite3
+
+    # Read only: checking a store never writes it (nor creates a missing one).
+    return sqlite3.connect(f"{Path(db).resolve().as_uri()}?mode=ro", uri=True, timeout=30)
+
+
+def _tables(db: Path) -> set[str]:
+    import sqlite3
+
+    try:
+        con = _sqlite(db)
+        try:
+            return {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as err:
+        raise UserError(f"tracking store {db}: not a readable SQLite database ({err}); move it aside to start "
+                        "a fresh store") from None
+
+
+def _schema_version(db: Path) -> str | None:
+    con = _sqlite(db)
+    try:
+        row = con.execute("SELECT version_num FROM alembic_version").fetchone()
+    finally:
+        con.close()
+    return row[0] if row else None
+
+
+def _count_runs(db: Path) -> int:
+    con = _sqlite(db)
+    try:
+        return int(con.execute("SELECT COUNT(*) FROM runs").fetchone()[0])
+    finally:
+        con.close()
+
+
+def _create_store(db: Path, *, replace: bool = False) -> None:
+    """MLflow's schema built in `.<name>.creating-<pid>` beside `db`, then linked to `db` (never over a store
+    another process finished first; `replace`: over an empty file)."""
+    import sqlalchemy
+    from mlflow.store.db.utils import _initialize_tables
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    tmp = db.with_name(f".{db.name}{_CREATING}{os.getpid()}")
+    _remove_temp(tmp)
+    log.info("creating the tracking store %s (MLflow's schema, once)", db)
+    engine = sqlalchemy.create_engine(f"{SQLITE_PREFIX}{tmp}")
+    try:
+        _initialize_tables(engine)  # MLflow's own creation: the initial tables, then every migration
+    finally:
+        engine.dispose()
+    try:
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        if replace:
+            os.replace(tmp, db)
+        else:
+            try:
+                os.link(tmp, db)  # fails when another process linked its store first: keep that one
+            except FileExistsError:
+                pass
+            except OSError:  # a file system without hard links
+                if not db.exists():
+                    os.replace(tmp, db)
+        _fsync_folder(db.parent)
+    finally:
+        _remove_temp(tmp)
+
+
+def _remove_temp(tmp: Path) -> None:
+    for path in (tmp, tmp.with_name(tmp.name + "-journal")):
+        path.unlink(missing_ok=True)
+
+
+def _remove_stale_stores(db: Path) -> None:
+    """Temporary stores of killed processes (their pid gone) are removed: they were never the store."""
+    if not db.parent.is_dir():
+        return
+    for tmp in db.parent.glob(f".{db.name}{_CREATING}*"):
+        pid = tmp.name.rpartition(_CREATING)[2].removesuffix("-journal")
+        if pid.isdigit() and not _alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _fsync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _artifact_location(uri: str, experiment: str) -> str | None:
@@ -284,7 +496,10 @@ class RunInfo:
 
 
 def get_run(run_id: str, *, uri: str | None = None) -> RunInfo | None:
-    """The run's summary, or None when the store has no such run."""
+    """The run's summary, or None when the store has no such run (a local store that does not exist
+    yet has none, and reading it must not create it: `train --resume ID`, `eval --run-id ID`)."""
+    if store_missing(uri):
+        return None
     try:
         run = client(uri).get_run(run_id)
     except MlflowException:

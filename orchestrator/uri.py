@@ -33,6 +33,41 @@ def is_remote(uri: str) -> bool:
     return uri.startswith(("http://", "https://"))
 
 
+# The stores MLflow 3 opens itself: its SQLAlchemy dialects (with an optional `+driver`) and a
+# tracking server. The old file store (a bare path or file:) is refused by MLflow 3 unless opted in.
+_DB_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql")
+_SERVER_SCHEMES = ("http", "https", "databricks")
+
+
+def check_tracking_uri(uri: str, *, source: str = "MLFLOW_TRACKING_URI") -> None:
+    """UserError (one line) for a tracking URI no store can open: an unknown scheme, or a SQLite
+    path that is a folder or lies under a file. Pure (no network, nothing written): the CLI calls it
+    before any work; whether a server answers is tracking.check_reachable's."""
+    from orchestrator.errors import UserError
+
+    text = uri.strip()
+    scheme, sep, _ = text.partition("://")
+    base = scheme.lower().partition("+")[0]
+    hint = ("expected sqlite:///path/to/mlflow.db, http(s)://host:port of an `mlflow server`, or a "
+            "postgresql:// / mysql:// / mssql:// database URL")
+    if not sep and text.lower() != "databricks":
+        raise UserError(f"{source} {uri!r}: not a URL ({hint})")
+    if base not in _DB_SCHEMES + _SERVER_SCHEMES:
+        raise UserError(f"{source} {uri!r}: unsupported scheme {scheme!r} ({hint})")
+    db = sqlite_path(text)
+    if db is None:
+        return
+    if str(db) in ("", ":memory:"):
+        raise UserError(f"{source} {uri!r}: names no database file ({hint})")
+    if db.is_dir():
+        raise UserError(f"{source} {uri!r}: {db} is a folder, not a database file (e.g. {SQLITE_PREFIX}{db / 'mlflow.db'})")
+    parent = db.parent
+    while not parent.exists() and parent.parent != parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserError(f"{source} {uri!r}: {parent} is a file, so {db} cannot be created")
+
+
 def artifact_root(uri: str) -> Path | None:
     """Where artifacts of a local SQLite store live (`<db folder>/artifacts`); None otherwise."""
     db = sqlite_path(uri)

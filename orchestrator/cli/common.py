@@ -80,6 +80,10 @@ def _show_version(value: bool) -> None:
         raise typer.Exit()
 
 
+# The commands that open the tracking store (`data` and `model` never do).
+TRACKING_COMMANDS = frozenset({"train", "eval", "study", "report", "demo", "runs", "tune", "ui"})
+
+
 def global_options(
     ctx: typer.Context,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging, tracebacks included.")] = False,
@@ -91,6 +95,10 @@ def global_options(
 ) -> None:
     """Run, track, tune and report ablation studies of SaliencyI2PLoc (image -> LiDAR localization)."""
     setup_logging(verbose=verbose)
+    if ctx.invoked_subcommand in TRACKING_COMMANDS and "--help" not in _interrupt["argv"]:
+        from orchestrator.uri import check_tracking_uri, tracking_uri
+
+        check_tracking_uri(tracking_uri())  # a URI no store can open: one line before any work
     if system_metrics:  # MLflow's own switch (tracking.system_metrics_enabled): spawned workers inherit it
         os.environ["MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING"] = "true"
     show_help_without_command(ctx)

@@ -145,6 +145,9 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
         if not is_remote(uri):
             if (root := artifact_root(uri)) is not None:
                 root.parent.mkdir(parents=True, exist_ok=True)
+            from orchestrator.tracking import ensure_store
+
+            ensure_store(uri)  # created whole before the server opens it (its own creation is not atomic)
             cmd = [_executable("mlflow"), "server", "--backend-store-uri", uri, *_artifact_root(uri),
                    "--host", HOST, "--port", str(port), "--workers", "1"]
             procs.append(subprocess.Popen(cmd, stdout=out("mlflow"), stderr=subprocess.STDOUT, start_new_session=True))
