@@ -23,6 +23,7 @@ import yaml
 from numpy.typing import NDArray
 
 from orchestrator.errors import DataError
+from orchestrator.yamlio import StrictSafeLoader
 
 FORMAT = "i2ploc-prepared/1"
 SOURCES = ("synthetic", "kitti360", "kitti")
@@ -80,7 +81,8 @@ def open_dataset(root: Path) -> PreparedDataset:
     if not meta_path.is_file():
         raise DataError(f"{meta_path}: missing (not a prepared dataset; run `i2ploc data synth` or `data prepare`)")
     try:
-        meta = yaml.safe_load(meta_path.read_text())
+        # The project's strict reader: the safe loader, no key given twice, aliases bounded.
+        meta = yaml.load(meta_path.read_text(encoding="utf-8"), Loader=StrictSafeLoader)  # noqa: S506
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
         raise DataError(f"{meta_path}: unreadable ({_one_line(err)})") from None
     if not isinstance(meta, dict):
@@ -103,6 +105,9 @@ def open_dataset(root: Path) -> PreparedDataset:
     sequences: dict[str, SequenceInfo] = {}
     for name, entry in seqs.items():
         name = str(name)
+        if not is_path_component(name):  # a name is a folder of the dataset: `../x` would read outside it
+            raise DataError(f"{meta_path}: sequence name {name!r} must be a single folder name (no '/', '..' "
+                            "or absolute path)")
         if not isinstance(entry, dict):
             raise DataError(f"{meta_path}: sequences.{name} must be a mapping with split and frames")
         split = entry.get("split")
@@ -118,6 +123,11 @@ def open_dataset(root: Path) -> PreparedDataset:
     return PreparedDataset(
         root=root, source=source, image_size=(size[0], size[1]), sequences=sequences, skipped=tuple(skipped)
     )
+
+
+def is_path_component(name: str) -> bool:
+    """`name` names one entry inside a folder: not empty, `.` or `..`, no separator, no NUL byte."""
+    return bool(name) and name not in (".", "..") and not any(c in name for c in ("/", "\\", "\0"))
 
 
 def _read_index(*, root: Path, sequence: str) -> tuple[FrameRecord, ...]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import difflib
 import io
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -149,14 +150,14 @@ def study_path(name_or_path: str, *, search: Sequence[Path] | None = None) -> Pa
     """A study NAME (looked up in ./studies, then the shipped studies) or a path to a YAML file."""
     candidate = Path(name_or_path)
     if candidate.suffix in (".yaml", ".yml"):
-        if not candidate.is_file():
+        if not os.path.lexists(candidate):
             raise ConfigError(f"study file {candidate} not found")
         return candidate
     dirs = list(search) if search is not None else _search_dirs()
     for d in dirs:
         for suffix in (".yaml", ".yml"):
             p = d / f"{name_or_path}{suffix}"
-            if p.is_file():
+            if p.is_file() or os.path.lexists(p):  # a FIFO, folder or symlink loop: the reader names it
                 return p
     names = sorted({p.stem for d in dirs if d.is_dir() for p in d.glob("*.y*ml")})
     hint = difflib.get_close_matches(name_or_path, names, n=1, cutoff=0.5)

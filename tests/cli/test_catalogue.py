@@ -11,6 +11,7 @@ check) are marked slow.
 from __future__ import annotations
 
 import hashlib
+import os
 import pickle
 import shutil
 import socket
@@ -358,3 +359,73 @@ VALUE_CASES = [
 @pytest.mark.parametrize("case", [pytest.param(c, id=c.id, marks=c.marks) for c in VALUE_CASES])
 def test_bad_value_gives_one_line_and_writes_nothing(case: Case, project: Path, prepared: Path, tmp_path: Path) -> None:
     test_bad_input_gives_one_line_and_writes_nothing(case, project, prepared, tmp_path)
+
+
+# ------------------------------------------------------------------ files that are not what they say (issue 22 items 7, 8)
+# A YAML alias bomb (a few hundred bytes of aliases of aliases, billions of values expanded), a
+# study "file" that is a FIFO (reading it would block for ever), a folder or a symlink loop, and
+# a prepared dataset whose sequence names step out of it: one line naming the file, exit 2.
+ALIAS_BOMB = "".join(f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9) if i else ', '.join(['x'] * 9)}]\n"
+                     for i in range(9))
+
+
+def _fifo(rel: str) -> Setup:
+    def setup(proj: Path, data: Path) -> None:
+        (proj / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.mkfifo(proj / rel)
+    return setup
+
+
+def _symlink_loop(rel: str) -> Setup:
+    def setup(proj: Path, data: Path) -> None:
+        (proj / rel).parent.mkdir(parents=True, exist_ok=True)
+        (proj / rel).symlink_to(proj / rel)
+    return setup
+
+
+def _rename_sequence(new: str) -> Setup:
+    def setup(proj: Path, data: Path) -> None:
+        meta = yaml.safe_load((data / "dataset.yaml").read_text())
+        meta["sequences"][new] = meta["sequences"].pop("s_train")
+        (data / "dataset.yaml").write_text(yaml.safe_dump(meta))
+    return setup
+
+
+HARDENING_CASES = [
+    Case("study-alias-bomb", ("study", "plan", "cat"), "cat.yaml: its aliases expand to more than",
+         _study(STUDY_OK.format(data="{data}", batch=2) + "reference:\n  values:\n" + "".join(
+             "    " + line + "\n" for line in ALIAS_BOMB.splitlines()))),
+    Case("study-alias-loop", ("study", "show", "cat"), "refers to a value that contains it",
+         _study(STUDY_OK.format(data="{data}", batch=2) + "description_loop: &d [1, *d]\n")),
+    Case("study-file-is-a-fifo", ("study", "plan", "cat"), "cat.yaml: is a FIFO", _fifo("studies/cat.yaml")),
+    Case("study-file-is-a-folder", ("study", "show", "cat"), "cat.yaml: is a folder",
+         lambda p, d: (p / "studies" / "cat.yaml").mkdir(parents=True)),
+    Case("study-file-symlink-loop", ("study", "run", "cat"), "cat.yaml: cannot be read", _symlink_loop("studies/cat.yaml")),
+    Case("study-path-is-a-fifo", ("study", "plan", "{proj}/x.yaml"), "x.yaml: is a FIFO", _fifo("x.yaml")),
+    Case("dataset-sequence-name-parent", ("train", "--data", "{data}"), "sequence name '../s_train' must be a single",
+         _rename_sequence("../s_train")),
+    Case("dataset-sequence-name-absolute", ("train", "--data", "{data}"), "must be a single folder name",
+         _rename_sequence("/tmp/s_train")),
+    Case("dataset-sequence-name-nested", ("study", "run", "cat"), "must be a single folder name",
+         _both(_rename_sequence("s_train/../../s_train"), _study_ok())),
+    Case("dataset-yaml-alias-bomb", ("train", "--data", "{data}"), "aliases expand to more than",
+         lambda p, d: (d / "dataset.yaml").write_text((d / "dataset.yaml").read_text() + ALIAS_BOMB)),
+]
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, id=c.id, marks=c.marks) for c in HARDENING_CASES])
+def test_unreadable_or_hostile_file_gives_one_line(case: Case, project: Path, prepared: Path, tmp_path: Path) -> None:
+    test_bad_input_gives_one_line_and_writes_nothing(case, project, prepared, tmp_path)
+
+
+def test_alias_bomb_fifo_and_loop_do_not_break_study_list(project: Path, prepared: Path) -> None:
+    _study_ok()(project, prepared)
+    _study("name: bomb\nrows: {a: {}}\nreference:\n  values:\n"
+           + "".join("    " + line + "\n" for line in ALIAS_BOMB.splitlines()), name="bomb.yaml")(project, prepared)
+    _fifo("studies/fifo.yaml")(project, prepared)
+    _symlink_loop("studies/loop.yaml")(project, prepared)
+    res = run_i2ploc("study", "list", cwd=project, timeout=60)
+    assert res.code == 0 and "Traceback" not in res.stderr, res.stderr
+    text = " ".join(res.stdout.split())
+    assert "a catalogue study" in text  # the good one, listed as usual
+    assert "aliases expand" in text and "is a FIFO" in text and "cannot be read" in text
