@@ -6,6 +6,12 @@ file); optuna-dashboard reads the tuning storage (the given --storage, the tunin
 work queue's journal: the queue's trials are bookkeeping, not a search. Both are child processes in their own process groups, stopped on Ctrl-C, SIGTERM
 or SIGHUP alike. The ports are checked before anything starts: a taken port is a one-line error
 at once, not a server that dies after its start-up.
+
+A `kill -9` of `i2ploc ui` runs none of its own code, and the servers (mlflow's uvicorn and huey
+consumers, optuna-dashboard) would live on under pid 1 holding the ports. So a watchdog process
+is started first: it holds the read end of a pipe whose write end only this process has, learns
+each server's process group over it, and on end-of-file (this process gone, however it ended)
+stops those groups: SIGTERM, then SIGKILL after WATCHDOG_GRACE_S.
 """
 
 from __future__ import annotations
@@ -113,6 +119,61 @@ def _wait_http(url: str, *, proc: subprocess.Popen[bytes], timeout_s: float, nam
     raise UserError(f"{name} did not answer on {url} within {timeout_s:.0f} s")
 
 
+WATCHDOG_GRACE_S = 5.0
+
+# The watchdog's program (run with -c: nothing of this project imported, it starts in milliseconds).
+_WATCHDOG = r"""
+import os, signal, sys, time
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+groups = [int(line) for line in sys.stdin if line.strip().isdigit()]
+grace = float(sys.argv[1])
+
+def alive(group):
+    try:
+        os.killpg(group, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True
+
+for sig in (signal.SIGTERM, signal.SIGKILL):
+    for group in groups:
+        try:
+            os.killpg(group, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+    deadline = time.monotonic() + grace
+    while time.monotonic() < deadline and any(alive(g) for g in groups):
+        time.sleep(0.1)
+    groups = [g for g in groups if alive(g)]
+    if not groups:
+        break
+"""
+
+
+class Watchdog:
+    """Stops the registered process groups when this process ends, even by SIGKILL (see the module doc)."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", _WATCHDOG, str(WATCHDOG_GRACE_S)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def watch(self, proc: subprocess.Popen[bytes]) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(f"{proc.pid}\n".encode())  # its group id: started with start_new_session
+        self.proc.stdin.flush()
+
+    def close(self) -> None:
+        """After the servers were stopped: end the watchdog (it finds their groups gone)."""
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=2 * WATCHDOG_GRACE_S + 5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
 def _stop(proc: subprocess.Popen[bytes]) -> None:
     if proc.poll() is not None:
         return
@@ -140,6 +201,7 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
         check_port_free(dport, option="--port")
     procs: list[subprocess.Popen[bytes]] = []
     out = (lambda name: open(log_dir / f"{name}.log", "wb")) if log_dir else (lambda name: subprocess.DEVNULL)
+    watchdog = Watchdog()  # before any server: none may outlive this process
     try:
         mlflow_url = None
         if not is_remote(uri):
@@ -151,12 +213,14 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
             cmd = [_executable("mlflow"), "server", "--backend-store-uri", uri, *_artifact_root(uri),
                    "--host", HOST, "--port", str(port), "--workers", "1"]
             procs.append(subprocess.Popen(cmd, stdout=out("mlflow"), stderr=subprocess.STDOUT, start_new_session=True))
+            watchdog.watch(procs[-1])
             mlflow_url = f"http://{HOST}:{port}"
         dashboard_url = None
         if target is not None:
             cmd = [_executable("optuna-dashboard"), target, "--host", HOST, "--port", str(dport), "--quiet"]
             procs.append(subprocess.Popen(cmd, stdout=out("optuna-dashboard"), stderr=subprocess.STDOUT,
                                           start_new_session=True))
+            watchdog.watch(procs[-1])
             dashboard_url = f"http://{HOST}:{dport}"
         i = 0
         if mlflow_url:
@@ -169,6 +233,7 @@ def serve(*, port: int = 5000, dashboard_port: int | None = None, storage: str |
     finally:
         for p in procs:
             _stop(p)
+        watchdog.close()
 
 
 def _stop_on_signal(signum: int, frame: object) -> None:

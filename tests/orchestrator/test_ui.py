@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -151,5 +152,65 @@ def test_cli_ui_stops_its_servers_on_sigterm_and_sighup(project: Path, sig: sign
         with pytest.raises(OSError):
             socket.create_connection(("127.0.0.1", p), timeout=2).close()
         with socket.socket() as s:  # as a server binds it (SO_REUSEADDR: TIME_WAIT left by our requests is fine)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(("127.0.0.1", p))
+
+
+def _descendants(pid: int) -> list[int]:
+    import psutil
+
+    return [p.pid for p in psutil.Process(pid).children(recursive=True)]
+
+
+def _running(pids: list[int]) -> list[int]:
+    """The pids that are still running processes (a zombie waiting for pid 1 to reap it holds nothing)."""
+    import psutil
+
+    out = []
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                out.append(pid)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+@pytest.mark.slow
+def test_kill_9_of_ui_takes_every_server_process_with_it(project: Path) -> None:
+    """SIGKILL runs none of the ui's own code: the watchdog stops mlflow (uvicorn, huey consumers) and
+    optuna-dashboard within seconds, and both ports are free again (issue 22 item 9)."""
+    port = _free_port()
+    proc = subprocess.Popen([_entry_point(), "ui", "--port", str(port)], cwd=project, env={**os.environ},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, text=True)
+    servers: list[int] = []
+    try:
+        assert proc.stdout is not None
+        t0, out = time.time(), ""
+        while time.time() - t0 < 180 and "Ctrl-C" not in out:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            out += line
+        assert f"http://127.0.0.1:{port}" in out and f"http://127.0.0.1:{port + 1}" in out, out
+        assert _get(f"http://127.0.0.1:{port}/health")[0] == 200
+        time.sleep(2)  # mlflow's huey consumers start after the server answers
+        servers = [p for p in _descendants(proc.pid)]
+        assert len(servers) >= 3, servers  # watchdog, mlflow server (+ its workers), optuna-dashboard
+        proc.kill()  # SIGKILL to the ui process alone, as `kill -9 PID` does
+        proc.wait(timeout=10)
+        t_kill = time.monotonic()
+        while _running(servers) and time.monotonic() - t_kill < 15:
+            time.sleep(0.2)
+        gone_s = time.monotonic() - t_kill
+        assert not _running(servers), f"still running {gone_s:.1f} s after the kill: {_running(servers)}"
+    finally:
+        for pid in _running(servers):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    for p in (port, port + 1):
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", p), timeout=2).close()
+        with socket.socket() as s:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind(("127.0.0.1", p))
