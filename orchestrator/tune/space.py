@@ -222,7 +222,11 @@ def targets(study: Study, *, row: str | None = None) -> list[Target]:
         if row not in rows:
             raise UserError(f"--row {row!r}: not a tuned row of {study.name} (tuned: {', '.join(rows)})")
         rows = [row]
-    return [Target(study=study, row=r, spec=spec, base=study.runs_of(r)[0].config) for r in rows]
+    out = [Target(study=study, row=r, spec=spec, base=study.runs_of(r)[0].config) for r in rows]
+    for t in out:
+        if t.epochs < 1:  # a trial scores its best trained epoch (tune.objective): it needs one
+            raise ConfigError(f"{src}: row {t.row!r}: tuning needs train.epochs >= 1, got {t.epochs}")
+    return out
 
 
 def open_study(target: Target, qs: QueueStorage, *, sampler: optuna.samplers.BaseSampler | None = None,

@@ -53,6 +53,13 @@ def test_tuning_seeds_must_differ_and_objective_is_val(tmp_path: Path) -> None:
         tn.targets(parse_study(spec, path=tmp_path / "s.yaml"))
 
 
+def test_a_tuned_row_must_train_an_epoch(tmp_path: Path) -> None:
+    # a trial scores its best trained epoch (orchestrator.tune.objective): 0 epochs score nothing
+    spec = yaml.safe_load(STUDY.format(name="z", epochs=0, n_trials=3, pruner="none"))
+    with pytest.raises(ConfigError, match=r"row 'full': tuning needs train.epochs >= 1, got 0"):
+        tn.targets(parse_study(spec, path=tmp_path / "z.yaml"))
+
+
 
 
 @pytest.mark.parametrize("text, expected", [("Attn+Euc", "Attn_Euc"), ("..", "row"), (".", "row"), ("", "row"),
