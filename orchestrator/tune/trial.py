@@ -26,6 +26,7 @@ from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN
 from orchestrator.errors import ConfigError, StopRun
 from orchestrator.storage import QueueStorage, open_storage
+from orchestrator.tune.objective import objective_values
 from orchestrator.tune.space import (
     VAL_QUERIES_ATTR,
     Target,
@@ -289,7 +290,7 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
                 error = f"metric {missing[0]!r} missing or not finite (have {', '.join(sorted(metrics))})"
                 tracking.Tracker(run_id=out.run_id).terminate(status="FAILED", error=error)
                 break
-            values.append([float(metrics[n]) for n in names])
+            values.append(objective_values(out.run_id, names=names, directions=target.directions, metrics=metrics))
 
     state = {COMPLETE: TrialState.COMPLETE, PRUNED: TrialState.PRUNED, FAIL: TrialState.FAIL}[outcome_state]
     mean = [math.fsum(v[i] for v in values) / len(values) for i in range(len(values[0]))] if values else None
