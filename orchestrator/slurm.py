@@ -66,7 +66,7 @@ class SubmitSpec(BaseModel):
     sbatch_args: tuple[str, ...] = ()
     set_: tuple[str, ...] = ()
     runs_dir: str | None = None
-    checkpoint_every: float | None = Field(default=None, gt=0)
+    checkpoint_every: float | None = Field(default=None, ge=0)
     log_dir: Path
 
     @field_validator("time")
