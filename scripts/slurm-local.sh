@@ -57,7 +57,7 @@ AuthType=auth/munge
 CredType=cred/munge
 AuthInfo=socket=$MUNGE_SOCKET
 StateSaveLocation=$DIR/state
-SlurmdSpoolDir=$DIR/spool/slurmd-%n
+SlurmdSpoolDir=$DIR/spool
 SlurmctldPidFile=$DIR/slurmctld.pid
 SlurmdPidFile=$DIR/slurmd.pid
 SlurmctldLogFile=$DIR/log/slurmctld.log
@@ -111,6 +111,11 @@ start() {
     alive "$DIR/slurmd.pid" || slurmd -f "$CONF" -N "$NODE"
     local waited=0
     until node_idle; do
+        if [ "$waited" -ge 5 ] && ! { alive "$DIR/slurmctld.pid" && alive "$DIR/slurmd.pid"; }; then
+            say "slurmctld or slurmd exited (port $PORT or $((PORT + 1)) taken by another Slurm?):"
+            tail -n 20 "$DIR/log/slurmctld.log" "$DIR/log/slurmd.log" >&2 || true
+            exit 1
+        fi
         if [ "$waited" -ge "$START_TIMEOUT_S" ]; then
             say "the node did not become idle within ${START_TIMEOUT_S} s; sinfo says:"
             sinfo -N -l >&2 || true
