@@ -213,6 +213,9 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
                             config_hash=config_hash(cfg), device=numerics[T.DEVICE])
     tracker.set_tags(numerics)  # threads, BLAS pools, device, precision: what the numbers depend on
     tracker.set_tags({T.CUDA_VISIBLE: os.environ.get("CUDA_VISIBLE_DEVICES", "-") or "-"})
+    from orchestrator.model_record import model_tags
+
+    tracker.set_tags(model_tags(cfg))  # parameter counts and shapes: the report reads them, never builds a model
     return tracker
 
 

@@ -33,15 +33,32 @@ simulation with a seed std of 2 points of R@1 and 300 queries of varying difficu
   Satterthwaite t interval covered 0.88 at k = 2 (one degree of freedom mixed with a precise part
   is what that approximation gets wrong); the pivot covers 0.955-0.975 for k = 2, 3, 5, seed std
   0 to 4 points, 100 or 300 queries.
-- Test of a row against the baseline: query difficulty cancels in the paired difference, so the
-  seed part dominates. A t test on the difference with the seed variance POOLED over the two rows
-  (df = k_a + k_b - 2) is exact for equal seed variances; Welch's df (between 1 and 2 for k = 2)
-  gave a type-I error of 0.029 at k = 2, the pivot above with two independent chi-squares 0.004,
-  and an exact permutation over seeds can never reach p < 0.05 with 2 seeds per row (6 distinct
-  splits). The query part is added to the variance, the degrees of freedom stay those of the seeds
-  (conservative when rows differ query by query beyond seed noise, which over-claims nothing).
-- One seed per row: the seed variance cannot be estimated; the interval and test cover the query
-  sample only (binary outcomes: McNemar's exact test), and `seed_variance` says so.
+- Difference of a row and the baseline (Delta, its interval and its test are one construction:
+  the interval is the set of differences the test would not reject). Query difficulty cancels in
+  the difference, so the seed part dominates. Two tests, the report names the one used per row:
+  * seed-paired t (`paired-t`), when both rows ran the same seed numbers AND have the same
+    trainable parameter shapes (then a seed fixes initialisation and data order in both rows, and
+    the two rows' seed effects may be correlated): t on the k per-seed differences, df = k - 1.
+    Exact for any pair of seed variances and any correlation; correlated seeds make it stronger.
+  * Welch-type t (`welch-t`) otherwise: the two seed variances are estimated apart, with
+    Satterthwaite's degrees of freedom corrected for the bias of the plug-in (a squared sample
+    variance over-estimates sigma^4 by (k + 1) / (k - 1)), nu = (k + 1) r - 2 for equal k with
+    r = (A + B)^2 / (A^2 + B^2), clamped to [min k - 1, k_a + k_b - 2]. The plain plug-in df rejected a
+    true null 0.021-0.033 of the time at 2 seeds (conservative); the pooled df (k_a + k_b - 2) of the
+    earlier table 0.058-0.074 at 3-5 seeds for seed SDs 1 vs 4 and 0.5 vs 6 points (anti-
+    conservative). Numbers for both: tests/orchestrator/test_stats.py.
+  The query part the seed spread does not hold (rows that differ query by query beyond the seed
+  noise) is added to the variance; the degrees of freedom stay those of the seeds.
+- One seed in a row: its seed variance cannot be estimated, so there is no test of the module
+  effect, only Delta (`difference` says test "" and p NaN); with one seed in BOTH rows and binary
+  outcomes a query-level McNemar p is available (`query_level_test`) and must be labelled so: it
+  says the two runs differ on these queries, not that the module does (its type-I error as a test
+  of the module is 0.107 at a seed SD of 2 points).
+- Power (`power`, `minimal_detectable_effect`, `seeds_for_power`): the unpaired design with equal
+  seed SDs (sigma, the spread of one seed's value, query noise included) in both rows, the
+  noncentral t of the Welch statistic at df 2k - 2, two-sided, at alpha / m for m comparisons
+  (Holm's first and strictest step, so the power of every comparison is at least this). Pairing
+  can only help (its gain depends on a seed correlation a plan does not know).
 Holm's step-down correction keeps the family-wise error at alpha over all rows compared.
 """
 
@@ -224,61 +241,193 @@ def _pivot_half_width(*, spread: np.ndarray, shared: np.ndarray, df: int, level:
     return hi
 
 
-# --------------------------------------------------------------------------- paired test
+# --------------------------------------------------------------------------- difference (Delta)
+PAIRED_T = "paired-t"
+WELCH_T = "welch-t"
+MCNEMAR_QUERIES = "mcnemar (query-level)"
+TESTS = {
+    PAIRED_T: "seed-paired t on the per-seed differences (same seeds, same parameter shapes; df = seeds - 1)",
+    WELCH_T: "Welch-type t (seed variances of the two rows apart; bias-corrected Satterthwaite df)",
+    MCNEMAR_QUERIES: "McNemar's exact test on the two single runs: query-level, not a test of the module",
+}
+
+
 @dataclass(frozen=True)
-class Comparison:
-    delta: float  # other's seed-mean minus the baseline's
-    p_value: float  # two-sided
-    test: str  # "seed-query-t" | "mcnemar" | "query-only"
-    seed_variance: bool  # False when neither row has 2 seeds: the test covers the query sample only
+class Difference:
+    """Delta = other - base (seed means), its interval and two-sided p from one construction."""
+
+    delta: float
+    low: float  # NaN when no seed variance can be estimated (a row with one seed)
+    high: float
+    p_value: float  # NaN likewise
+    test: str  # PAIRED_T | WELCH_T | "" (no test of the module effect)
+    df: float  # NaN without a test
 
 
-def paired_test_from_moments(m: Moments) -> tuple[np.ndarray, np.ndarray]:
-    """(delta, p), each (R,), for baseline row 0 vs row 1 with >= 2 seeds in at least one row."""
-    base, other = m.seed_values
-    ka, kb = base.shape[1], other.shape[1]
-    df = ka + kb - 2
-    if df < 1:
-        raise ValueError("the seed-query t test needs 2 seeds in at least one row")
-    delta = other.mean(axis=1) - base.mean(axis=1)
-    sa = base.var(axis=1, ddof=1) * (ka - 1) if ka > 1 else 0.0
-    sb = other.var(axis=1, ddof=1) * (kb - 1) if kb > 1 else 0.0
-    pooled = (sa + sb) / df  # one seed variance for both rows: exact df for k = 2 (docstring)
-    residual = _residual(m)
-    shared = np.maximum(m.contrast_var - residual / ka - residual / kb, 0.0)
-    var = pooled * (1 / ka + 1 / kb) + shared
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.abs(delta) / np.sqrt(var)
-    p = np.where(var > 0, 2 * sps.t.sf(t, df), np.where(delta == 0, 1.0, 0.0))
-    return delta, p
+def welch_df(*, spread_a: np.ndarray, spread_b: np.ndarray, ka: int, kb: int) -> np.ndarray:
+    """Satterthwaite's df with each squared variance term debiased (docstring), clamped to its range.
 
-
-def paired_test(*, base: np.ndarray, other: np.ndarray, statistic: Statistic | None = None, n_boot: int = 1000,
-                seed: int = 0) -> Comparison:
-    """Two-sided test of `other` against `base`: samples (seeds, queries[, columns]) on the same queries.
-
-    With one seed in both rows the seed variance is not estimable: binary per-query outcomes
-    (statistic=None on 0/1 values) get McNemar's exact test on the two runs, anything else a normal
-    test on the query-bootstrap variance; `seed_variance` is then False.
+    spread_* = seed variance / k of each row (A, B). E[s^4] = sigma^4 (k + 1) / (k - 1), so sigma^4 / (k - 1)
+    is estimated by s^4 / (k + 1), and the square of the sum loses its two variance terms' excess.
     """
+    num = (spread_a + spread_b) ** 2 - 2 * spread_a**2 / (ka + 1) - 2 * spread_b**2 / (kb + 1)
+    den = spread_a**2 / (ka + 1) + spread_b**2 / (kb + 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nu = np.where(den > 0, num / den, float(ka + kb - 2))
+    return np.clip(nu, min(ka, kb) - 1, ka + kb - 2)
+
+
+def difference_from_moments(m: Moments, *, paired: bool, level: float = 0.95
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(delta, low, high, p, df), each (R,).
+
+    `paired`: `m` holds ONE row, the per-seed differences other - base of seeds with the same numbers
+    (`paired_moments`): a t on their mean, df = k - 1. Else `m` holds two rows, baseline first, each with
+    >= 2 seeds: the Welch-type t (module docstring). Either way the query part the seed spread does not hold
+    (rows that differ query by query beyond the seed noise) is added to the variance, UNclamped: the moment
+    estimate is unbiased, and clamping a noisy estimate at 0 biased the variance up (type-I 0.028 instead of
+    0.05 for the paired test at 2 seeds); only the total is kept at or above half the seed part.
+    """
+    _check_level(level)
+    residual = _residual(m)
+    if paired:
+        if len(m.seed_values) != 1:
+            raise ValueError("a paired test takes the moments of the per-seed differences (one row)")
+        d = m.seed_values[0]
+        k = d.shape[1]
+        if k < 2:
+            raise ValueError(f"a paired test needs 2 seeds, got {k}")
+        delta = d.mean(axis=1)
+        seed_part = d.var(axis=1, ddof=1) / k
+        shared = m.query_var[0] - residual / k
+        df = np.full(delta.shape, float(k - 1))
+    else:
+        base, other = m.seed_values
+        ka, kb = base.shape[1], other.shape[1]
+        if ka < 2 or kb < 2:
+            raise ValueError(f"a test of the difference needs 2 seeds in both rows, got {ka} and {kb}")
+        delta = other.mean(axis=1) - base.mean(axis=1)
+        shared = m.contrast_var - residual / ka - residual / kb
+        spread_a, spread_b = base.var(axis=1, ddof=1) / ka, other.var(axis=1, ddof=1) / kb
+        seed_part = spread_a + spread_b
+        df = welch_df(spread_a=spread_a, spread_b=spread_b, ka=ka, kb=kb)
+    sd = np.sqrt(np.maximum(seed_part + shared, seed_part / 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.abs(delta) / sd
+        p = np.where(sd > 0, 2 * sps.t.sf(t, df), np.where(delta == 0, 1.0, 0.0))
+    half = sps.t.ppf((1 + level) / 2, df) * sd
+    return delta, delta - half, delta + half, p, df
+
+
+def paired_moments(*, base: np.ndarray, other: np.ndarray, statistic: Statistic | None = None,
+                   n_boot: int = 1000, seed: int = 0) -> Moments:
+    """Moments of the per-seed differences other - base (seeds in the same order, same seed numbers) as one
+    row: (R, k, Q) / (k, Q) for the mean, (k, Q, ...) with a bootstrap over the shared queries otherwise.
+
+    A seed's two runs may be correlated query by query (same initialisation and data order), so the
+    differences are analysed as one row: their own residual, not two independent ones, is subtracted."""
     base, other = np.asarray(base), np.asarray(other)
+    if base.shape != other.shape:
+        raise ValueError(f"paired rows need the same seeds and queries, got {base.shape=} {other.shape=}")
     if statistic is None:
-        if base.ndim != 2 or other.ndim != 2:
-            raise ValueError(f"the mean statistic needs (seeds, queries) samples, got {base.shape=} {other.shape=}")
-        if base.shape[0] == other.shape[0] == 1 and _binary(base) and _binary(other):
-            p = mcnemar_exact(a=base[0], b=other[0])
-            return Comparison(delta=float(other.mean() - base.mean()), p_value=p, test="mcnemar",
-                              seed_variance=False)
+        return mean_moments([np.asarray(other, dtype=np.float64) - np.asarray(base, dtype=np.float64)])
+    q = _check_queries([base], axis=1)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, q, size=(n_boot, q))
+    values = np.array([statistic(b) - statistic(a) for a, b in zip(base, other, strict=True)], dtype=np.float64)
+    draws = np.array([[statistic(b[i]) - statistic(a[i]) for a, b in zip(base, other, strict=True)] for i in idx],
+                     dtype=np.float64)
+    joint = np.array([draws.mean(axis=1).var(ddof=1)])
+    return Moments(seed_values=(values[None],), query_var=(joint,),
+                   seed_query_var=(np.array([draws.var(axis=0, ddof=1).mean()]),), contrast_var=joint, queries=q)
+
+
+def difference(*, base: np.ndarray, other: np.ndarray, paired: bool, statistic: Statistic | None = None,
+               level: float = 0.95, n_boot: int = 1000, seed: int = 0) -> Difference:
+    """Delta of `other` against `base` (samples (seeds, queries[, columns]) on the same queries), its
+    interval and test; a row with one seed gets Delta only (no interval, no p: module docstring)."""
+    base, other = np.asarray(base), np.asarray(other)
+    if statistic is None and (base.ndim != 2 or other.ndim != 2):
+        raise ValueError(f"the mean statistic needs (seeds, queries) samples, got {base.shape=} {other.shape=}")
+    if base.shape[0] < 2 or other.shape[0] < 2:
+        _check_queries([base, other], axis=1)
+        value = (lambda x: float(np.mean(x))) if statistic is None else statistic
+        delta = float(np.mean([value(s) for s in other]) - np.mean([value(s) for s in base]))
+        return Difference(delta=delta, low=math.nan, high=math.nan, p_value=math.nan, test="", df=math.nan)
+    if paired:
+        m = paired_moments(base=base, other=other, statistic=statistic, n_boot=n_boot, seed=seed)
+    elif statistic is None:
         m = mean_moments([base, other])
     else:
         m = bootstrap_moments([base, other], statistic=statistic, n_boot=n_boot, seed=seed)
-    if base.shape[0] == other.shape[0] == 1:
-        delta = float(m.seed_values[1][0, 0] - m.seed_values[0][0, 0])
-        sd = math.sqrt(float(m.contrast_var[0]))
-        p = 2 * float(sps.norm.sf(abs(delta) / sd)) if sd > 0 else (1.0 if delta == 0 else 0.0)
-        return Comparison(delta=delta, p_value=p, test="query-only", seed_variance=False)
-    delta_arr, p_arr = paired_test_from_moments(m)
-    return Comparison(delta=float(delta_arr[0]), p_value=float(p_arr[0]), test="seed-query-t", seed_variance=True)
+    d, low, high, p, df = (float(x[0]) for x in difference_from_moments(m, paired=paired, level=level))
+    return Difference(delta=d, low=low, high=high, p_value=p, test=PAIRED_T if paired else WELCH_T, df=df)
+
+
+def query_level_test(*, base: np.ndarray, other: np.ndarray) -> float | None:
+    """McNemar's exact p of two single runs' binary per-query outcomes (1-D or (1, Q)); None otherwise.
+
+    A query-level statement (these two runs differ on these queries), never a test of the module."""
+    a, b = np.asarray(base), np.asarray(other)
+    a, b = (x[0] if x.ndim == 2 and x.shape[0] == 1 else x for x in (a, b))
+    if a.ndim != 1 or b.ndim != 1 or not (_binary(a) and _binary(b)):
+        return None
+    return mcnemar_exact(a=a, b=b)
+
+
+# --------------------------------------------------------------------------- power of a design
+def power(*, effect: float, seed_sd: float, seeds: int, comparisons: int = 1, alpha: float = 0.05) -> float:
+    """Power of the unpaired two-row test at `seeds` per row for a true difference `effect` (same unit as
+    seed_sd, the SD of one seed's value), two-sided at alpha / comparisons (Holm's strictest step)."""
+    if seeds < 2:
+        return math.nan
+    if seed_sd <= 0:
+        return 1.0 if effect != 0 else alpha / max(1, comparisons)
+    df = 2 * seeds - 2
+    a = alpha / max(1, comparisons)
+    crit = sps.t.ppf(1 - a / 2, df)
+    nc = abs(effect) / (seed_sd * math.sqrt(2 / seeds))
+    upper = float(sps.nct.sf(crit, df, nc))
+    if not 0.0 <= upper <= 1.0:  # scipy's noncentral t loses precision far out in the tail (large nc)
+        upper = float(sps.norm.sf(crit - nc))
+    return min(1.0, upper + float(sps.nct.cdf(-crit, df, nc)))
+
+
+def minimal_detectable_effect(*, seed_sd: float, seeds: int, comparisons: int = 1, alpha: float = 0.05,
+                              target: float = 0.8) -> float:
+    """The smallest true difference the design finds with probability `target` (NaN below 2 seeds)."""
+    if seeds < 2:
+        return math.nan
+    if seed_sd <= 0:
+        return 0.0
+    from scipy.optimize import brentq
+
+    hi = seed_sd
+    while power(effect=hi, seed_sd=seed_sd, seeds=seeds, comparisons=comparisons, alpha=alpha) < target:
+        hi *= 2
+    return float(brentq(lambda e: power(effect=e, seed_sd=seed_sd, seeds=seeds, comparisons=comparisons,
+                                        alpha=alpha) - target, 0.0, hi, xtol=1e-6 * seed_sd))
+
+
+def seeds_for_power(*, effect: float, seed_sd: float, comparisons: int = 1, alpha: float = 0.05,
+                    target: float = 0.8, most: int = 500) -> int | None:
+    """Seeds per row for power `target` at `effect`; None when even `most` seeds do not reach it."""
+    for k in range(2, most + 1):  # power grows with the seeds: the first count that reaches the target
+        if power(effect=effect, seed_sd=seed_sd, seeds=k, comparisons=comparisons, alpha=alpha) >= target:
+            return k
+    return None
+
+
+def pooled_seed_sd(groups: Sequence[Sequence[float]]) -> tuple[float, int]:
+    """(pooled within-group SD, its degrees of freedom) of per-seed values grouped by row (rows with
+    one finite value add nothing); (NaN, 0) when no row has two."""
+    ss, df = 0.0, 0
+    for g in groups:
+        x = np.asarray([v for v in g if v is not None and math.isfinite(v)], dtype=np.float64)
+        if x.size > 1:
+            ss += float(((x - x.mean()) ** 2).sum())
+            df += x.size - 1
+    return (math.sqrt(ss / df), df) if df else (math.nan, 0)
 
 
 def _binary(a: np.ndarray) -> bool:

@@ -45,6 +45,11 @@ THREAD_ENV = "i2ploc.thread_env"  # OMP/MKL/OPENBLAS_NUM_THREADS as the process 
 PRECISION = "i2ploc.precision"
 PRETRAINED = "i2ploc.pretrained"  # "none" when a preset that expects pretrained weights ran without
 MAX_F1_DEFINITION = "i2ploc.max_f1_definition"  # "paper" | "place_recognition" (evaluate.F1_DEFINITIONS)
+# The model as trained (runner, at the start of a run): the report reads its parameter counts and pairs two
+# rows' seeds only when their trainable parameter shapes agree (a digest of names and shapes).
+PARAMS_TRAINABLE = "i2ploc.params_trainable"
+PARAMS_TOTAL = "i2ploc.params_total"
+PARAM_SHAPES = "i2ploc.param_shapes"
 GIT_COMMIT = "git.commit"
 GIT_DIRTY = "git.dirty"
 VERSION_PREFIX = "version."  # version.<package>

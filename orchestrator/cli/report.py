@@ -23,6 +23,12 @@ class ReportFormat(StrEnum):  # orchestrator.report.FORMATS (a test keeps the tw
     md = "md"
     latex = "latex"
     csv = "csv"
+    json = "json"
+
+
+class LatexStyle(StrEnum):  # orchestrator.report.LATEX_STYLES
+    compact = "compact"  # booktabs, paper width: switches, R@1/R@5/R@20/max F1 with intervals, Delta, p
+    full = "full"  # every column of the Markdown table
 
 
 class ReportBy(StrEnum):
@@ -62,8 +68,10 @@ def report(
     by: Annotated[ReportBy, typer.Option("--by", help="row: one table; sequence: one table per test sequence "
                                          "(urban and highway apart, as the paper's Tab. 2).")] = ReportBy.row,
     set_: SetOpt = None,
+    latex: Annotated[LatexStyle, typer.Option("--latex", help="LaTeX table: compact (paper width) or full "
+                                              "(every column).")] = LatexStyle.compact,
 ) -> None:
-    """The ablation table of a study: mean ± std over seeds, 95% intervals, Δ and paired tests vs the baseline."""
+    """The ablation table of a study: mean ± std over seeds, 95% intervals, Δ with its interval and test vs the baseline."""
     from orchestrator import report as rp
     from orchestrator.cli.study import load_checked, run_command
 
@@ -71,7 +79,7 @@ def report(
     metrics = tuple(metric_column(m) for m in metric or ()) or None  # None: the default columns
     if out is not None:
         if fmt is ReportFormat.rich:
-            raise UserError("--out needs --format md, latex or csv (rich is for the terminal)")
+            raise UserError("--out needs --format md, latex, csv or json (rich is for the terminal)")
         from orchestrator.preflight import check_output_file
 
         check_output_file(out, what="--out")
@@ -88,7 +96,7 @@ def report(
     if fmt is ReportFormat.rich:
         print_report(*tables)
         return
-    text = rp.render_many(tables, fmt=fmt.value)  # type: ignore[arg-type]
+    text = rp.render_many(tables, fmt=fmt.value, latex=latex.value)  # type: ignore[arg-type]
     if out is None:
         stdout_console.out(text, end="", highlight=False)
         return
@@ -107,8 +115,15 @@ def write_text(path: Path, text: str) -> None:
 
 
 def print_report(*tables: rp.Report) -> None:
+    # Piped or redirected (e.g. `make demo | tee`), rich would squeeze the table into 80 columns; COLUMNS, when
+    # set, is the width asked for. In a terminal, columns that do not fit are left out and named.
+    import os
+
     from orchestrator import report as rp
 
-    # Piped or redirected (e.g. `make demo | tee`), rich would squeeze the table into 80 columns.
-    console = stdout_console if stdout_console.is_terminal else Console(width=220)
-    console.print(rp.render_many(tables, fmt="rich"))
+    columns = os.environ.get("COLUMNS", "")
+    if stdout_console.is_terminal:
+        console = stdout_console
+    else:
+        console = Console(width=int(columns) if columns.isdigit() and int(columns) > 0 else 220)
+    console.print(rp.render_many(tables, fmt="rich", width=console.width))

@@ -23,6 +23,8 @@ from orchestrator.report.metrics import (
     F1_DEFINITION_PARAM,
     F1_DEFINITIONS,
     LEGACY_F1_DEFINITION,
+    NO_POSITIVE_PARAM,
+    NO_POSITIVE_POLICIES,
     MetricName,
     known_metrics,
     parse_metric,
@@ -112,16 +114,18 @@ class RowReport:
     seeds: int  # finished runs aggregated
     planned_seeds: int
     cells: Mapping[str, Cell]  # metric -> cell
-    p_value: float | None  # paired test vs baseline on the table's first metric (raw)
-    p_adjusted: float | None  # Holm-corrected over the rows compared
-    test: str  # "seed-query-t" | "mcnemar" | "query-only" | ""
+    p_value: float | None  # test of the module effect vs baseline on the table's first metric (raw); None: no test
+    p_adjusted: float | None  # Holm-corrected over the comparisons of the family (rows, or rows x sequences)
+    test: str  # stats.PAIRED_T | stats.WELCH_T | stats.MCNEMAR_QUERIES (query-level p only) | ""
     reference: Mapping[str, float]  # paper values (recall in percent, max_f1 in [0, 1])
     train_s: float | None  # mean wall time of a run
-    params: int | None  # trainable parameters of the row's model
+    params: int | None  # trainable parameters of the row's model (recorded on its runs at training time)
     run_ids: tuple[str, ...] = ()  # in seed order
     run_seeds: tuple[int, ...] = ()
     epochs: tuple[int | None, ...] = ()  # selected checkpoint epoch per run, in seed order
     marks: tuple[str, ...] = ()  # MARKS keys
+    delta_ci: tuple[float, float] = (math.nan, math.nan)  # 95% interval of Delta (the test's construction)
+    query_p: float | None = None  # one seed in both rows: McNemar's query-level p (never a module test)
 
     @property
     def flagged(self) -> bool:
@@ -139,11 +143,25 @@ class Report:
     notes: tuple[str, ...] = field(default_factory=tuple)
     scope: str = ""  # "" = all test queries; else e.g. "sequence 2013_05_28_drive_0000_sync"
     f1_definition: str | None = None  # the runs' max F1 definition ("mixed" when they disagree)
+    design: Design | None = None  # the power of the planned design on the compared metric
+    no_positive: str | None = None  # the runs' eval.no_positive ("mixed" when they disagree)
+    family: str = ""  # what Holm corrects over when wider than this table's rows (e.g. rows x sequences)
 
     @property
     def compared_metric(self) -> str | None:
         """The metric Delta and p are about (the first column)."""
         return self.metrics[0] if self.metrics else None
+
+
+@dataclass(frozen=True)
+class Design:
+    """The minimal detectable effect of the planned design on the compared metric (stats.power)."""
+
+    seed_sd: float  # pooled within-row SD of one seed's value (metric units: a fraction for R@N)
+    sd_df: int  # its degrees of freedom
+    seeds: int  # seeds per row as planned (the fewest of the rows compared)
+    comparisons: int  # the family Holm corrects over
+    mde: float  # NaN below 2 seeds
 
 
 # --------------------------------------------------------------------------- per-query samples
@@ -273,28 +291,65 @@ def compute_report(
              for row, runs in row_runs.items()}
     _mark_deltas_and_best(cells, baseline=baseline, metrics=metrics)
     tests = _tests(row_runs, baseline=baseline, metric=metrics[0] if metrics else None, n_boot=n_boot, seed=seed)
-    compared = [row for row in study.rows if tests[row][0] is not None]
-    adjusted = dict(zip(compared, stats.holm([tests[r][0] for r in compared]), strict=True))
+    compared = [row for row in study.rows if tests[row].p_value is not None]
+    adjusted = dict(zip(compared, stats.holm([tests[r].p_value for r in compared]), strict=True))
 
     ref = study.spec.reference
     rows = []
     for row, runs in row_runs.items():
         durations = [r.duration_s for r in runs if r.duration_s is not None]
         reference = dict(ref.values.get(row, {})) if ref else {}
+        t = tests[row]
         rows.append(RowReport(
             name=row, switches=study.switch_values().get(row, {}), seeds=len(runs),
-            planned_seeds=len(study.runs_of(row)), cells=cells[row], p_value=tests[row][0],
-            p_adjusted=adjusted.get(row), test=tests[row][1], reference=reference,
-            train_s=float(np.mean(durations)) if durations else None, params=(params or {}).get(row),
+            planned_seeds=len(study.runs_of(row)), cells=cells[row], p_value=t.p_value,
+            p_adjusted=adjusted.get(row), test=t.test, reference=reference,
+            train_s=float(np.mean(durations)) if durations else None,
+            params=(params or {}).get(row) or recorded_parameters(runs),
             run_ids=tuple(r.run_id for r in runs), run_seeds=tuple(r.seed for r in runs),
             epochs=tuple(r.selected_epoch for r in runs), marks=_marks(runs, compared_with_paper=bool(reference)),
+            delta_ci=t.interval, query_p=t.query_p,
         ))
     definitions = {r.f1_computed_as for r in results}
     f1_definition = definitions.pop() if len(definitions) == 1 else ("mixed" if definitions else None)
+    policies = {_no_positive(r) for r in results}
     report = Report(study=study.name, description=study.spec.description, baseline=baseline, metrics=metrics,
                     rows=tuple(rows), reference_source=ref.source if ref else None, scope=scope,
-                    f1_definition=f1_definition)
-    return replace(report, notes=tuple(_notes(report, results=results, compared=len(compared))))
+                    f1_definition=f1_definition,
+                    no_positive=policies.pop() if len(policies) == 1 else ("mixed" if policies else None))
+    report = replace(report, design=design_of(report, row_runs=row_runs, comparisons=len(compared)))
+    return replace(report, notes=tuple(table_notes(report, results=results)))
+
+
+def _no_positive(r: RunResult) -> str:
+    """The policy the run logged (its flattened config), else the one its RunResult was read with."""
+    return r.params.get(NO_POSITIVE_PARAM) or r.no_positive
+
+
+def recorded_parameters(runs: Sequence[RunResult]) -> int | None:
+    """Trainable parameters as the runner recorded them at training time (tag); None for older runs."""
+    for r in runs:
+        value = r.tags.get(tags.PARAMS_TRAINABLE)
+        if value and value.isdigit():
+            return int(value)
+    return None
+
+
+def design_of(report: Report, *, row_runs: Mapping[str, Sequence[RunResult]], comparisons: int,
+              seeds: int | None = None) -> Design | None:
+    """The MDE of the planned design: seed SD pooled within the rows on the compared metric, the fewest
+    planned seeds of a row (or `seeds`), Holm over `comparisons` (at least one); None without a seed SD."""
+    metric = report.compared_metric
+    if metric is None or report.baseline is None:
+        return None
+    groups = [[run_value(r, metric) for r in runs] for runs in row_runs.values()]
+    sd, df = stats.pooled_seed_sd(groups)
+    if not df:
+        return None
+    k = seeds if seeds is not None else min((r.planned_seeds for r in report.rows), default=0)
+    family = max(1, comparisons or len(report.rows) - 1)
+    return Design(seed_sd=sd, sd_df=df, seeds=k, comparisons=family,
+                  mde=stats.minimal_detectable_effect(seed_sd=sd, seeds=k, comparisons=family))
 
 
 def _cell(runs: Sequence[RunResult], metric: MetricName, *, n_boot: int, seed: int) -> Cell:
@@ -326,23 +381,51 @@ def _mark_deltas_and_best(cells: dict[str, dict[str, Cell]], *, baseline: str | 
                     cells[row][metric] = replace(cells[row][metric], best=True)
 
 
+@dataclass(frozen=True)
+class RowTest:
+    p_value: float | None = None
+    test: str = ""
+    interval: tuple[float, float] = (math.nan, math.nan)
+    query_p: float | None = None
+
+
+def paired_rows(base: Sequence[RunResult], other: Sequence[RunResult]) -> bool:
+    """Whether a seed-paired test applies: the same seed numbers in both rows, and every run of both
+    recorded the same trainable parameter shapes (then a seed fixes initialisation and data order in
+    both). Runs without the recorded shapes (older runs) are compared unpaired."""
+    if sorted(r.seed for r in base) != sorted(r.seed for r in other):
+        return False
+    shapes = {r.tags.get(tags.PARAM_SHAPES) for r in (*base, *other)}
+    return len(shapes) == 1 and None not in shapes and "" not in shapes
+
+
 def _tests(row_runs: Mapping[str, list[RunResult]], *, baseline: str | None, metric: str | None, n_boot: int,
-           seed: int) -> dict[str, tuple[float | None, str]]:
-    out: dict[str, tuple[float | None, str]] = {row: (None, "") for row in row_runs}
+           seed: int) -> dict[str, RowTest]:
+    out = {row: RowTest() for row in row_runs}
     if baseline is None or metric is None or not row_runs.get(baseline):
         return out
     m = parse_metric(metric)
+    base_runs = row_runs[baseline]
     for row, runs in row_runs.items():
         if row == baseline or not runs:
             continue
-        # Both rows on the queries every run of either has: the same indices are resampled for all.
-        samples = aligned_samples([*row_runs[baseline], *runs], m)
+        # Both rows on the queries every run of either has: the same indices are resampled for all. Runs are
+        # in seed order, so a paired test lines up the same seed numbers.
+        samples = aligned_samples([*base_runs, *runs], m)
         if samples is None:
             continue
-        k = len(row_runs[baseline])
-        c = stats.paired_test(base=samples[:k], other=samples[k:], statistic=_statistic(m, row_runs[baseline]),
-                              n_boot=n_boot, seed=seed)
-        out[row] = (c.p_value, c.test)
+        k = len(base_runs)
+        base, other = samples[:k], samples[k:]
+        statistic = _statistic(m, base_runs)
+        if k == 1 and len(runs) == 1:
+            q = stats.query_level_test(base=base, other=other) if statistic is None else None
+            out[row] = RowTest(test=stats.MCNEMAR_QUERIES if q is not None else "", query_p=q)
+            continue
+        d = stats.difference(base=base, other=other, paired=paired_rows(base_runs, runs), statistic=statistic,
+                             n_boot=n_boot, seed=seed)
+        if not d.test:  # one seed in one of the rows: Delta only
+            continue
+        out[row] = RowTest(p_value=d.p_value, test=d.test, interval=(d.low, d.high))
     return out
 
 
@@ -365,21 +448,41 @@ def _numerics(r: RunResult, tag: str) -> object:
     return frozenset(value.split(";")) if tag == tags.BLAS_THREADS else value
 
 
-def _notes(report: Report, *, results: Sequence[RunResult], compared: int) -> list[str]:
+def table_notes(report: Report, *, results: Sequence[RunResult]) -> list[str]:
+    """The lines under the table: estimand, tests, design, protocol, marks."""
     notes = []
     metric = report.compared_metric
-    if compared and metric:
+    compared = sum(r.p_value is not None for r in report.rows)
+    if metric and report.baseline is not None and any(r.cells[metric].delta is not None for r in report.rows):
         notes.append(
-            f"Δ and p: {metric} against '{report.baseline}' on the queries both rows have; p two-sided, "
-            f"Holm-corrected over {compared} rows, * = p < {ALPHA}. Test: t on the difference of seed means with the "
-            "seed variance pooled over both rows (df = seeds - 2) plus the shared-query variance; with one seed in "
-            "both rows McNemar's exact test (R@N) or a query-bootstrap test (max F1)")
-    elif report.baseline is not None and metric:
+            f"Δ: {metric} of the row minus '{report.baseline}', as an expected value over training seeds and test-query "
+            "sets, on the queries both rows have; its 95% interval and p come from one construction (the interval "
+            "holds the differences the test would not reject)")
+    if compared and metric:
+        used = sorted({r.test for r in report.rows if r.p_value is not None})
+        notes.append(f"p two-sided, Holm-corrected over {report.family or f'{compared} comparisons'}, "
+                     f"* = p < {ALPHA}; test per row: "
+                     + "; ".join(f"{t} = {stats.TESTS[t]}" for t in used))
+    elif report.baseline is not None and metric and not any(r.test for r in report.rows):
         notes.append(f"no paired test: {metric} has no per-query outcomes in these runs (logged values only)")
+    if any(r.query_p is not None for r in report.rows):
+        notes.append("q = query-level McNemar p of two single runs (one seed per row): these two runs differ on these "
+                     "queries; it is not evidence about the module (seed-to-seed variance is not in it), so no star")
+    d = report.design
+    if d is not None and metric:
+        f, unit = (100.0, " points") if parse_metric(metric).base.startswith("recall@") else (1.0, "")
+        mde = "not defined below 2 seeds" if not math.isfinite(d.mde) else f"{d.mde * f:.1f}{unit}"
+        notes.append(f"design: minimal detectable effect on {metric} at power 0.8 with {d.seeds} seeds per row, Holm over "
+                     f"{d.comparisons} comparisons (unpaired): {mde}; seed SD {d.seed_sd * f:.2f}{unit} pooled within "
+                     f"rows ({d.sd_df} df); `i2ploc study plan {report.study} --power --effect E` gives seeds per row")
+    if report.no_positive is not None and metric and parse_metric(metric).base.startswith("recall@"):
+        notes.append(f"no positive: {NO_POSITIVE_POLICIES.get(report.no_positive, report.no_positive)} "
+                     f"(eval.no_positive={report.no_positive})")
     single = [r.name for r in report.rows if r.seeds == 1]
     if single:
         notes.append(f"† = one finished seed ({', '.join(single)}): seed variance is not accounted for in its "
-                     "interval or test (they cover the sample of test queries only)")
+                     "interval (it covers the sample of test queries only); its Δ has no interval and no test of the "
+                     "module effect")
     used = sorted({m for r in report.rows for m in r.marks})
     notes += [f"{m} = {MARKS[m]}" for m in used]
     if report.f1_definition is not None and any(parse_metric(m).base == "max_f1" for m in report.metrics):

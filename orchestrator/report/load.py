@@ -8,6 +8,7 @@ import logging
 import os
 import tempfile
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +16,17 @@ import numpy as np
 from orchestrator import tags
 from orchestrator.data.lineage import CurrentDigests
 from orchestrator.errors import UserError
-from orchestrator.report.compute import QueryOutcomes, Report, RunResult, compute_report, resolve_metrics
-from orchestrator.report.metrics import parse_metric, sequences
+from orchestrator.report.compute import (
+    QueryOutcomes,
+    Report,
+    RunResult,
+    compute_report,
+    recorded_parameters,
+    resolve_metrics,
+    table_notes,
+)
+from orchestrator.report.metrics import NO_POSITIVE_PARAM, parse_metric, sequences
+from orchestrator.stats import holm, minimal_detectable_effect
 from orchestrator.study import DEFAULT_METRICS, Study
 
 log = logging.getLogger(__name__)
@@ -64,36 +74,23 @@ def load_results(study: Study, *, cache: Path | None = None) -> list[RunResult]:
             except Exception as err:  # an older run without per-query outcomes: point values only
                 log.debug("no %s for run %s: %s", name, rec.run_id, err)
             out.append(RunResult(row=run.row, seed=run.seed, config_hash=h, run_id=rec.run_id, metrics=rec.metrics,
-                                 duration_s=rec.active_seconds, queries=queries, no_positive=run.config.eval.no_positive,
+                                 duration_s=rec.active_seconds, queries=queries,
+                                 no_positive=rec.params.get(NO_POSITIVE_PARAM) or run.config.eval.no_positive,
                                  tags=rec.tags, params=rec.params))
     return out
 
 
-def row_parameters(study: Study) -> dict[str, int | None]:
-    """Trainable parameters of each row's model (built on CPU from its config, weights not loaded)."""
-    try:
-        from models.i2ploc import build_model
-    except ImportError:
-        return {}
-    counts: dict[str, int | None] = {}
-    cache: dict[str, int | None] = {}
-    for row in study.rows:
-        model_cfg = study.runs_of(row)[0].config.model.model_copy(update={"pretrained": None})
-        key = model_cfg.model_dump_json()
-        if key not in cache:
-            try:
-                model = build_model(model_cfg)
-                cache[key] = sum(p.numel() for p in model.parameters() if p.requires_grad)
-            except Exception as err:  # a model that cannot be built here is reported, not fatal for the table
-                log.warning("could not count parameters of row %s: %s", row, err)
-                cache[key] = None
-        counts[row] = cache[key]
-    return counts
+def row_parameters(study: Study, *, results: Sequence[RunResult] = ()) -> dict[str, int | None]:
+    """Trainable parameters of each row's model as its runs recorded them at training time (tags.PARAMS_TRAINABLE).
+
+    Never builds a model (a report imports no torch): rows whose runs predate the recording get None ('-')."""
+    return {row: recorded_parameters([r for r in results if r.row == row]) for row in study.rows}
 
 
 def build_report(study: Study, *, metrics: Sequence[str] | None = None, n_boot: int = 1000) -> Report:
     """The study's table from the tracking store (`metrics` None: the default columns)."""
-    return compute_report(study, results=load_results(study), metrics=metrics, params=row_parameters(study),
+    results = load_results(study)
+    return compute_report(study, results=results, metrics=metrics, params=row_parameters(study, results=results),
                           n_boot=n_boot)
 
 
@@ -106,7 +103,7 @@ def build_reports(study: Study, *, metrics: Sequence[str] | None = None, by: str
     if by not in ("row", "sequence"):
         raise ValueError(f"by must be 'row' or 'sequence', got {by=}")
     results = load_results(study)
-    params = row_parameters(study) if results else {}
+    params = row_parameters(study, results=results)
     table = compute_report(study, results=results, metrics=metrics, params=params, n_boot=n_boot)
     if by == "row" or not any(r.seeds for r in table.rows):
         return [table]
@@ -137,4 +134,20 @@ def sequence_reports(study: Study, *, results: Sequence[RunResult], metrics: Seq
             names.append("/".join(parts))
         out.append(compute_report(study, results=results, metrics=names, params=params, n_boot=n_boot,
                                   scope=f"test sequence {seq}"))
+    return holm_over_tables(out, results=results)
+
+
+def holm_over_tables(tables: Sequence[Report], *, results: Sequence[RunResult]) -> list[Report]:
+    """Holm over every comparison of several tables at once (rows x sequences): one family, one correction."""
+    keys = [(i, j) for i, t in enumerate(tables) for j, r in enumerate(t.rows) if r.p_value is not None]
+    adjusted = dict(zip(keys, holm([tables[i].rows[j].p_value for i, j in keys]), strict=True))
+    family = max(1, len(keys))
+    out = []
+    for i, t in enumerate(tables):
+        rows = tuple(replace(r, p_adjusted=adjusted.get((i, j))) for j, r in enumerate(t.rows))
+        design = t.design and replace(t.design, comparisons=family, mde=minimal_detectable_effect(
+            seed_sd=t.design.seed_sd, seeds=t.design.seeds, comparisons=family))
+        t = replace(t, rows=rows, design=design,
+                    family=f"{len(keys)} comparisons (rows x {len(tables)} test sequences)")
+        out.append(replace(t, notes=tuple(table_notes(t, results=results))))
     return out

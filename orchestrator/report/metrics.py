@@ -20,6 +20,11 @@ SPLITS = ("test", "val")
 # The config key (flattened, as logged in the run's params) that names the max F1 definition;
 # the runner also tags it (tags.MAX_F1_DEFINITION). Names and meanings: evaluate.F1_DEFINITIONS.
 F1_DEFINITION_PARAM = "eval.f1"
+NO_POSITIVE_PARAM = "eval.no_positive"  # how Recall@N counts queries without a positive: "fail" | "exclude"
+NO_POSITIVE_POLICIES = {
+    "fail": "queries without a positive in the database count as failures (the paper's denominator: all queries)",
+    "exclude": "queries without a positive in the database are left out of Recall@N (not the paper's denominator)",
+}
 LEGACY_F1_DEFINITION = "place_recognition"  # what runs logged before the definition was a setting
 F1_DEFINITIONS = {
     "paper": "the paper's definition (only the top-1 is judged: rejected with the top-1 within 20 m is a false "

@@ -1,24 +1,34 @@
-"""The table model as rich / Markdown / LaTeX / CSV, and the inputs of the per-study plots.
+"""The table model as rich / Markdown / LaTeX / CSV / JSON, and the inputs of the per-study plots.
 
-Every cell is traceable: CSV has the run ids of each row in a column, Markdown and LaTeX list them
-in a footnote block under the table (with each run's seed and selected epoch).
+Every cell is traceable: CSV and JSON have the run ids of each row, Markdown and LaTeX list them
+in a footnote block under the table (with each run's seed and selected epoch). LaTeX is a compact
+booktabs table by default (switch ticks, R@1 / R@5 / R@20 / max F1 with intervals, Delta, p) that
+fits a paper column; `latex="full"` gives every column. The rich table fits the terminal: columns
+that do not fit are left out, in a fixed order, and a line under the table names them.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
 
+from orchestrator import stats
 from orchestrator.report.compute import ALPHA, Report, RowReport, RunResult
 from orchestrator.report.metrics import parse_metric
 
-Format = Literal["rich", "md", "latex", "csv"]
-FORMATS: tuple[str, ...] = ("rich", "md", "latex", "csv")
+Format = Literal["rich", "md", "latex", "csv", "json"]
+FORMATS: tuple[str, ...] = ("rich", "md", "latex", "csv", "json")
+LatexStyle = Literal["compact", "full"]
+LATEX_STYLES: tuple[str, ...] = ("compact", "full")
+# the test column: short names of stats' tests
+_TEST_LABEL = {stats.PAIRED_T: "paired", stats.WELCH_T: "Welch", stats.MCNEMAR_QUERIES: "query-level"}
+DELTA_CI = "Δ 95% CI"
 _SHORT = {"recall@1": "R@1", "recall@5": "R@5", "recall@10": "R@10", "recall@15": "R@15", "recall@20": "R@20",
           "max_f1": "max F1", "ap": "AP"}
 
@@ -102,11 +112,26 @@ def _headers(report: Report, *, compact: bool = False) -> list[str]:
         if m in detail:
             heads.append("95% CI")
     if report.baseline is not None and report.compared_metric:
-        heads += [f"Δ{short(report.compared_metric)}", "p (Holm)"]
+        heads += [f"Δ{short(report.compared_metric)}", DELTA_CI, "p (Holm)", "test"]
     if report.reference_source:
         heads += [f"paper {short(m)}" for m in detail]
     heads += ["time/run", "params", "marks"]
     return heads
+
+
+def _interval(ci: tuple[float, float], metric: str, *, signed: bool = False) -> str:
+    if not all(math.isfinite(x) for x in ci):
+        return ""
+    return f"[{_num(ci[0], metric, signed=signed)}, {_num(ci[1], metric, signed=signed)}]"
+
+
+def _p_cell(r: RowReport) -> str:
+    """The module test's Holm p with its star; a query-level p only labelled as such ('q'), never starred."""
+    if r.p_adjusted is not None:
+        return _p(r.p_adjusted) + ("*" if r.p_adjusted < ALPHA else "")
+    if r.query_p is not None:
+        return f"q {_p(r.query_p)}"
+    return ""
 
 
 def _text_rows(report: Report, *, bold: Any, check: tuple[str, str], compact: bool = False) -> list[list[str]]:
@@ -123,19 +148,20 @@ def _text_rows(report: Report, *, bold: Any, check: tuple[str, str], compact: bo
             value = "–" if c.n == 0 else _num(c.mean, m) + (f" ± {_num(c.std, m)}" if math.isfinite(c.std) else "")
             cells.append(bold(value) if c.best else value)
             if m in detail:
-                cells.append(f"[{_num(c.ci[0], m)}, {_num(c.ci[1], m)}]" if c.n and math.isfinite(c.ci[0]) else "")
+                cells.append(_interval(c.ci, m) if c.n else "")
         if report.baseline is not None and compared:
             c = r.cells[compared]
             cells.append(_num(c.delta, compared, signed=True) if c.delta is not None else "")
-            star = "*" if r.p_adjusted is not None and r.p_adjusted < ALPHA else ""
-            cells.append(_p(r.p_adjusted) + star)
+            cells.append(_interval(r.delta_ci, compared, signed=True))
+            cells.append(_p_cell(r))
+            cells.append(_TEST_LABEL.get(r.test, r.test))
         if report.reference_source:
             for m in detail:
                 v = r.reference.get(parse_metric(m).base)
                 # references are stored as printed (recall already in percent)
                 cells.append("" if v is None else f"{v:.2f}")
         cells.append(_duration(r.train_s))
-        cells.append(f"{r.params / 1e6:.2f} M" if r.params else "")
+        cells.append(f"{r.params / 1e6:.2f} M" if r.params else "-")
         cells.append(" ".join(r.marks))
         out.append(cells)
     return out
@@ -173,28 +199,35 @@ def _run_lines(report: Report) -> list[str]:
 
 
 # --------------------------------------------------------------------------- formats
-def render(report: Report, *, fmt: Format) -> Any:
-    """rich -> a rich Table (print it with a console); md / latex / csv -> a string."""
+def render(report: Report, *, fmt: Format, latex: LatexStyle = "compact", width: int | None = None) -> Any:
+    """rich -> a rich Table (print it with a console; `width`: the terminal's, columns that do not fit are
+    left out and named); md / latex / csv / json -> a string."""
     if fmt == "csv":
         return _csv([report])
+    if fmt == "json":
+        return _json([report])
     if fmt == "md":
         return _markdown(report)
     if fmt == "latex":
-        return _latex(report)
+        return _latex(report, style=latex)
     if fmt == "rich":
-        return _rich(report)
+        return _rich(report, width=width)
     raise ValueError(f"fmt must be one of {FORMATS}, got {fmt=}")
 
 
-def render_many(reports: Sequence[Report], *, fmt: Format) -> Any:
-    """Several tables (e.g. one per test sequence): one CSV with a scope column, else one after the other."""
+def render_many(reports: Sequence[Report], *, fmt: Format, latex: LatexStyle = "compact",
+                width: int | None = None) -> Any:
+    """Several tables (e.g. one per test sequence): one CSV with a scope column, one JSON list, else one after
+    the other."""
     if fmt == "csv":
         return _csv(reports)
+    if fmt == "json":
+        return _json(reports)
     if fmt == "rich":
         from rich.console import Group
 
-        return Group(*(_rich(r) for r in reports))
-    return "\n".join(render(r, fmt=fmt) for r in reports)
+        return Group(*(_rich(r, width=width) for r in reports))
+    return "\n".join(render(r, fmt=fmt, latex=latex) for r in reports)
 
 
 def _markdown(report: Report) -> str:
@@ -210,24 +243,63 @@ def _markdown(report: Report) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _latex(report: Report) -> str:
-    heads = _headers(report)
+def _latex(report: Report, *, style: LatexStyle = "compact") -> str:
+    if style not in LATEX_STYLES:
+        raise ValueError(f"latex style must be one of {LATEX_STYLES}, got {style=}")
     esc = _latex_escape
     # sentinels survive escaping and become LaTeX commands afterwards
-    rows = _text_rows(report, bold=lambda s: "\x00B" + s + "\x00E", check=("\x00C", ""))
+    if style == "full":
+        heads = _headers(report)
+        rows = _text_rows(report, bold=lambda s: "\x00B" + s + "\x00E", check=("\x00C", ""))
+        caption = f"{_title(report)}. " + " ".join(_footer(report))
+    else:
+        heads, rows = _compact(report)
+        caption = (f"{_title(report)}. Mean over seeds with its 95% interval (recall in %). "
+                   + " ".join(report.notes))
     lines = ["\\begin{table}[t]", "\\centering", "\\small",
              "\\begin{tabular}{l" + "c" * (len(heads) - 1) + "}", "\\toprule",
              " & ".join(esc(h) for h in heads) + " \\\\", "\\midrule"]
     for row in rows:
         cells = (esc(c).replace("\x00B", "\\textbf{").replace("\x00E", "}").replace("\x00C", "\\checkmark")
                  for c in row)
+        # a compact cell's second line (its interval): \shortstack is core LaTeX (no package needed)
+        cells = ("\\shortstack{" + c.replace("\x00N", "\\\\ \\scriptsize ") + "}" if "\x00N" in c else c
+                 for c in cells)
         lines.append(" & ".join(cells) + " \\\\")
     lines += ["\\bottomrule", "\\end{tabular}",
-              "\\caption{" + esc(f"{_title(report)}. " + " ".join(_footer(report))) + "}",
+              "\\caption{" + esc(caption) + "}",
               "\\par\\smallskip\\footnotesize MLflow runs: "
               + "; ".join(esc(line) for line in _run_lines(report)),
               "\\end{table}"]
     return "\n".join(lines) + "\n"
+
+
+def _compact(report: Report) -> tuple[list[str], list[list[str]]]:
+    """The paper-width table: row, switch ticks, each metric's mean over its interval (one cell, two lines),
+    Delta over its interval, p; \\x00N separates a cell's two lines."""
+    switch_cols = list(report.rows[0].switches) if report.rows else []
+    heads = ["", *switch_cols, *(short(m) for m in report.metrics)]
+    compared = report.compared_metric
+    with_delta = report.baseline is not None and compared is not None
+    if with_delta:
+        heads += [f"Δ{short(compared)}", "p"]
+    rows = []
+    for r in report.rows:
+        cells = [r.name + (" †" if r.flagged else "")]
+        cells += [("\x00C" if v else "") if isinstance(v, bool) else str(v) for v in r.switches.values()]
+        for m in report.metrics:
+            c = r.cells[m]
+            value = "–" if c.n == 0 else _num(c.mean, m)
+            value = "\x00B" + value + "\x00E" if c.best else value
+            ci = _interval(c.ci, m) if c.n else ""
+            cells.append(value + ("\x00N" + ci if ci else ""))
+        if with_delta:
+            c = r.cells[compared]
+            ci = _interval(r.delta_ci, compared, signed=True)
+            cells.append((_num(c.delta, compared, signed=True) if c.delta is not None else "") + ("\x00N" + ci if ci else ""))
+            cells.append(_p_cell(r))
+        rows.append(cells)
+    return heads, rows
 
 
 def _latex_escape(s: str) -> str:
@@ -238,24 +310,102 @@ def _latex_escape(s: str) -> str:
     return s
 
 
-def _rich(report: Report) -> Any:
+# The rich table's columns in the order they are left out when the terminal is too narrow (the row name, the
+# seeds, the first metric, Delta with its interval and p always stay).
+_DROP_ORDER = ("params", "time/run", "paper", "epoch", "test", "marks", "other metrics", "95% CI", "switches")
+
+
+def _rich(report: Report, *, width: int | None = None) -> Any:
+    from rich.console import Console, Group
     from rich.markup import escape
     from rich.table import Table
+    from rich.text import Text
 
     heads = _headers(report, compact=True)
-    table = Table(title=_title(report).replace(": ", " — ", 1), caption="\n".join(_footer(report)),
-                  caption_justify="left")
     rows = _text_rows(report, bold=lambda s: "\x00B" + s + "\x00E", check=("✓", ""), compact=True)
+    groups = _rich_groups(report, heads)
+    keep = list(range(len(heads)))
+    dropped: list[str] = []
+
+    def build(caption: str) -> Any:
+        table = Table(title=_title(report).replace(": ", " — ", 1), caption=caption, caption_justify="left")
+        for i in keep:
+            # In a narrow terminal cells wrap at spaces ("37.1 ±" / "1.8"), never inside a number: every
+            # column is at least as wide as its longest word (a p-value, an interval bound, the header's).
+            words = [w for text in (heads[i], *(row[i] for row in rows)) for w in text.replace("\x00B", "").replace(
+                "\x00E", "").split()]
+            table.add_column(heads[i], justify="left" if i == 0 else "right",
+                             min_width=max(map(len, words), default=1))
+        for row in rows:
+            # "[12.1, 15.3]" and row names are text, not markup: escape first, then bold the sentinels
+            table.add_row(*(escape(row[i]).replace("\x00B", "[bold]").replace("\x00E", "[/bold]") for i in keep))
+        return table
+
+    if width is not None:
+        console = Console(width=width)
+        for group in _DROP_ORDER:
+            if console.measure(build("")).minimum <= width:
+                break
+            cols = groups.get(group, [])
+            if cols:
+                keep = [i for i in keep if i not in cols]
+                dropped += [heads[i] for i in cols]
+    caption = "\n".join(_footer(report))
+    table = build(caption)
+    if not dropped:
+        return table
+    note = Text(f"left out to fit {width} columns: {', '.join(dict.fromkeys(dropped))} "
+                "(a wider terminal, or --format md / csv / json, shows every column)", style="dim")
+    return Group(table, note)
+
+
+def _rich_groups(report: Report, heads: list[str]) -> dict[str, list[int]]:
+    """Column indices of each droppable group of the compact (terminal) headers."""
+    switches = len(report.rows[0].switches) if report.rows else 0
+    first = short(report.compared_metric) if report.compared_metric else None
+    groups: dict[str, list[int]] = {"switches": list(range(1, 1 + switches))}
+    ci_of_first = None
     for i, h in enumerate(heads):
-        # In a narrow terminal cells wrap at spaces ("37.1 ±" / "1.8"), never inside a number: every
-        # column is at least as wide as its longest word (a p-value, an interval bound, the header's).
-        words = [w for text in (h, *(row[i] for row in rows)) for w in text.replace("\x00B", "").replace(
-            "\x00E", "").split()]
-        table.add_column(h, justify="left" if i == 0 else "right", min_width=max(map(len, words), default=1))
-    for row in rows:
-        # "[12.1, 15.3]" and row names are text, not markup: escape first, then bold the sentinels
-        table.add_row(*(escape(c).replace("\x00B", "[bold]").replace("\x00E", "[/bold]") for c in row))
-    return table
+        if h in ("params", "time/run", "epoch", "test", "marks"):
+            groups.setdefault(h, []).append(i)
+        elif h.startswith("paper "):
+            groups.setdefault("paper", []).append(i)
+        elif h == "95% CI" and ci_of_first is None:
+            ci_of_first = i
+            groups["95% CI"] = [i]
+    metric_cols = [i for i, h in enumerate(heads) if i > switches + 2 and h in {short(m) for m in report.metrics}]
+    groups["other metrics"] = [i for i in metric_cols if heads[i] != first]
+    return groups
+
+
+def _json(reports: Sequence[Report]) -> str:
+    """Every table as plain data (fractions, not percent; NaN as null), for scripts: one object per table."""
+    def num(x: float | None) -> float | None:
+        return None if x is None or not math.isfinite(x) else float(x)
+
+    out = []
+    for report in reports:
+        d = report.design
+        out.append({
+            "study": report.study, "scope": report.scope, "description": report.description,
+            "baseline": report.baseline, "metrics": list(report.metrics), "compared_metric": report.compared_metric,
+            "no_positive": report.no_positive, "f1_definition": report.f1_definition,
+            "reference_source": report.reference_source, "notes": list(report.notes),
+            "design": None if d is None else {"seed_sd": num(d.seed_sd), "seed_sd_df": d.sd_df, "seeds": d.seeds,
+                                              "comparisons": d.comparisons, "mde": num(d.mde), "power": 0.8},
+            "rows": [{
+                "row": r.name, "baseline": r.name == report.baseline, "switches": dict(r.switches),
+                "seeds": r.seeds, "planned_seeds": r.planned_seeds, "run_seeds": list(r.run_seeds),
+                "run_ids": list(r.run_ids), "selected_epochs": list(r.epochs),
+                "cells": {m: {"n": c.n, "mean": num(c.mean), "std": num(c.std), "ci": [num(c.ci[0]), num(c.ci[1])],
+                              "delta": num(c.delta), "best": c.best} for m, c in r.cells.items()},
+                "delta_ci": [num(r.delta_ci[0]), num(r.delta_ci[1])], "p_value": num(r.p_value),
+                "p_holm": num(r.p_adjusted), "test": r.test, "query_level_p": num(r.query_p),
+                "reference": dict(r.reference), "time_per_run_s": num(r.train_s), "params": r.params,
+                "marks": list(r.marks),
+            } for r in report.rows],
+        })
+    return json.dumps(out, indent=2, ensure_ascii=False) + "\n"
 
 
 def _csv(reports: Sequence[Report]) -> str:
@@ -275,7 +425,7 @@ def _csv(reports: Sequence[Report]) -> str:
     heads = ["scope", "row", "baseline", *switch_cols, "seeds", "planned_seeds", "selected_epochs"]
     for m in first.metrics if first else ():
         heads += [f"{col(m)}_mean", f"{col(m)}_std", f"{col(m)}_ci_low", f"{col(m)}_ci_high", f"{col(m)}_delta"]
-    heads += ["compared_metric", "p_value", "p_holm", "test"]
+    heads += ["compared_metric", "delta_ci_low", "delta_ci_high", "p_value", "p_holm", "test", "query_level_p"]
     heads += [f"paper_{parse_metric(m).base}" for m in (first.metrics if first else ())]
     heads += ["time_per_run_s", "params", "marks", "run_ids"]
     w.writerow(heads)
@@ -287,7 +437,8 @@ def _csv(reports: Sequence[Report]) -> str:
             for m in report.metrics:
                 c = r.cells[m]
                 row += [_f(c.mean), _f(c.std), _f(c.ci[0]), _f(c.ci[1]), _f(c.delta)]
-            row += [report.compared_metric or "", _f(r.p_value), _f(r.p_adjusted), r.test]
+            row += [report.compared_metric or "", _f(r.delta_ci[0]), _f(r.delta_ci[1]), _f(r.p_value),
+                    _f(r.p_adjusted), r.test, _f(r.query_p)]
             row += [_f(r.reference.get(parse_metric(m).base)) for m in report.metrics]
             row += [_f(r.train_s), r.params if r.params is not None else "", " ".join(r.marks), " ".join(r.run_ids)]
             w.writerow(row)

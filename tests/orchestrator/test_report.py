@@ -109,28 +109,57 @@ def test_rows_with_fewer_than_two_seeds_are_flagged_and_say_seed_variance_is_mis
     assert any("seed variance is not accounted for" in n and "Attn" in n for n in table.notes)
 
 
-def test_significance_is_the_seed_query_test_and_holm_corrected(study: Study, table: rp.Report) -> None:
+def test_the_test_is_welch_without_recorded_shapes_and_holm_over_the_rows_tested(study: Study,
+                                                                                 table: rp.Report) -> None:
     big, small = _row(table, "Attn+Euc"), _row(table, "Attn")
-    assert big.test == "seed-query-t" and big.p_value < 0.01
+    assert big.test == stats.WELCH_T and big.p_value < 0.01  # runs without recorded parameter shapes: unpaired
     keep = np.arange(Q) >= 5
     results = _results(study)
-    expected = stats.paired_test(base=_samples(results, "none", keep=keep), other=_samples(results, "Attn+Euc", keep=keep))
+    expected = stats.difference(base=_samples(results, "none", keep=keep),
+                                other=_samples(results, "Attn+Euc", keep=keep), paired=False)
     assert big.p_value == pytest.approx(expected.p_value)
-    assert small.p_value is not None and small.p_value > 0.05  # same hit rate: noise only
-    assert [big.p_adjusted, small.p_adjusted] == pytest.approx(stats.holm([big.p_value, small.p_value]))
+    assert big.delta_ci == pytest.approx((expected.low, expected.high))
+    assert big.delta_ci[0] < big.cells["test/recall@1"].delta < big.delta_ci[1]
+    # one seed (Attn): Delta, but no interval, no p and no star for the module effect
+    assert small.p_value is None and small.test == "" and small.cells["test/recall@1"].delta is not None
+    assert math.isnan(small.delta_ci[0]) and small.p_adjusted is None
+    assert big.p_adjusted == pytest.approx(stats.holm([big.p_value])[0])
     assert _row(table, "none").p_value is None
 
 
-def test_one_seed_each_uses_mcnemar(study: Study) -> None:
+def test_rows_with_the_same_seeds_and_recorded_shapes_are_paired(study: Study) -> None:
+    results = _results(study, run_tags={tags.PARAM_SHAPES: "abc123"})
+    t = rp.compute_report(study, results=results, n_boot=50)
+    row = _row(t, "Attn+Euc")
+    keep = np.arange(Q) >= 5
+    expected = stats.difference(base=_samples(results, "none", keep=keep),
+                                other=_samples(results, "Attn+Euc", keep=keep), paired=True)
+    assert row.test == stats.PAIRED_T and row.p_value == pytest.approx(expected.p_value)
+    assert row.delta_ci == pytest.approx((expected.low, expected.high))
+    md = rp.render(t, fmt="md")
+    assert "| paired |" in md and "paired-t = seed-paired t" in md
+    # other shapes in one row: unpaired
+    other = [rp.RunResult(**{**r.__dict__, "tags": {tags.PARAM_SHAPES: "x" if r.row == "Attn+Euc" else "abc123"}})
+             for r in results]
+    assert _row(rp.compute_report(study, results=other, n_boot=50), "Attn+Euc").test == stats.WELCH_T
+
+
+def test_one_seed_each_gives_delta_and_a_query_level_p_without_star(study: Study) -> None:
     keep = {("none", 0), ("Attn+Euc", 0)}
     drop = {(r.row, r.seed) for r in study.runs} - keep
     t = rp.compute_report(study, results=_results(study, drop=drop), n_boot=100)
     row = _row(t, "Attn+Euc")
-    assert row.test == "mcnemar"
+    assert row.test == stats.MCNEMAR_QUERIES and row.p_value is None and row.p_adjusted is None
     a = next(r for r in _results(study) if (r.row, r.seed) == ("none", 0)).queries
     b = next(r for r in _results(study) if (r.row, r.seed) == ("Attn+Euc", 0)).queries
     keep_q = (a.rank > 0) & (b.rank > 0)
-    assert row.p_value == pytest.approx(stats.mcnemar_exact(a=a.rank[keep_q] == 1, b=b.rank[keep_q] == 1))
+    assert row.query_p == pytest.approx(stats.mcnemar_exact(a=a.rank[keep_q] == 1, b=b.rank[keep_q] == 1))
+    assert row.query_p < 0.001  # a large gap: a module test would have starred it
+    md = rp.render(t, fmt="md")
+    line = next(x for x in md.splitlines() if x.startswith("| Attn+Euc"))
+    assert "q <0.001" in line and "*" not in line.replace("**", "")
+    assert any(n.startswith("q = query-level McNemar p") for n in t.notes)
+    assert t.design is None  # no row has 2 seeds: no seed SD to plan with
 
 
 def test_delta_and_p_are_on_the_first_metric(study: Study) -> None:
@@ -253,10 +282,26 @@ def test_markdown_has_switch_checks_bold_best_flags_references_and_run_ids(table
 
 
 def test_latex_escapes_bolds_and_lists_run_ids(table: rp.Report) -> None:
-    tex = rp.render(table, fmt="latex")
+    tex = rp.render(table, fmt="latex", latex="full")
     assert "\\begin{tabular}" in tex and "\\textbf{" in tex and "\\checkmark" in tex
     assert "$\\pm$" in tex and "±" not in tex
     assert "MLflow runs: " in tex and "id-none-2 (seed 2, epoch 3)" in tex
+
+
+def test_latex_is_compact_by_default(table: rp.Report) -> None:
+    """Booktabs, switch ticks, R@1 / R@5 / R@20 / max F1 each over its interval, Delta over its interval, p."""
+    tex = rp.render(table, fmt="latex")
+    head = next(line for line in tex.splitlines() if line.startswith(" & "))
+    assert head.split(" & ") == ["", "Attn", "Euc", "R@1", "R@5", "R@20", "max F1", "$\\Delta$R@1", "p \\\\"]
+    assert "\\begin{tabular}{lcccccccc}" in tex and "\\toprule" in tex and "\\bottomrule" in tex
+    big = _row(table, "Attn+Euc")
+    lo, hi = (x * 100 for x in big.delta_ci)
+    line = next(x for x in tex.splitlines() if x.startswith("Attn+Euc"))
+    assert f"\\shortstack{{{big.cells['test/recall@1'].delta * 100:+.1f}\\\\ \\scriptsize [{lo:+.1f}, {hi:+.1f}]}}" in line
+    assert "\\checkmark" in line and "$\\pm$" not in tex and "Δ" not in tex
+    assert "MLflow runs: " in tex
+    with pytest.raises(ValueError, match="latex style"):
+        rp.render(table, fmt="latex", latex="wide")  # type: ignore[arg-type]
 
 
 def test_csv_holds_raw_numbers_and_run_ids(table: rp.Report) -> None:

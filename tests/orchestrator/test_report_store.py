@@ -100,7 +100,8 @@ def test_report_from_the_store(ws) -> None:
     assert "U" in none.marks and "P" in none.marks  # untrained selection; paper values without pretrained weights
     assert "N" in attn.marks and "P" not in attn.marks  # mixed threads; no paper values for attn
     assert none.cells["val/recall@1"].mean == pytest.approx(0.5)  # the selected checkpoint's, not the history's
-    assert attn.test == "seed-query-t" and attn.p_value < 0.05  # 2 seeds a row: df = 2, a 40-point gap gives ~0.04
+    # runs without recorded parameter shapes: unpaired; 2 seeds a row, a 40-point gap
+    assert attn.test == "welch-t" and attn.p_value < 0.05 and attn.delta_ci[0] > 0
     assert table.f1_definition == "paper"
 
 

@@ -94,30 +94,24 @@ def test_seeds_that_disagree_widen_the_interval() -> None:
     assert w_spread.high - w_spread.low > 3 * (w_same.high - w_same.low)
 
 
-def test_paired_test_one_seed_binary_is_mcnemar_and_says_so() -> None:
-    rng = np.random.default_rng(3)
-    a = (rng.random(200) < 0.5).astype(float)
-    b = np.where(rng.random(200) < 0.2, 1.0, a)
-    c = stats.paired_test(base=a[None], other=b[None])
-    assert c.test == "mcnemar" and not c.seed_variance
-    assert c.p_value == pytest.approx(stats.mcnemar_exact(a=a, b=b)) and c.delta == pytest.approx(b.mean() - a.mean())
-
-
-def test_paired_test_of_a_nonlinear_statistic_uses_the_shared_bootstrap() -> None:
+def test_difference_of_a_nonlinear_statistic_uses_the_shared_bootstrap() -> None:
     rng = np.random.default_rng(4)
     a = (rng.random((3, 300)) < 0.4).astype(float)
     b = (rng.random((3, 300)) < 0.7).astype(float)
     def median_like(x: np.ndarray) -> float:
         return float(np.mean(x) ** 2)
-    c = stats.paired_test(base=a, other=b, statistic=median_like, n_boot=300)
-    assert c.test == "seed-query-t" and c.seed_variance and c.p_value < 0.01
-    same = stats.paired_test(base=a, other=a.copy(), statistic=median_like, n_boot=300)
-    assert same.delta == 0 and same.p_value == pytest.approx(1.0)
+    for paired, test in ((False, stats.WELCH_T), (True, stats.PAIRED_T)):
+        c = stats.difference(base=a, other=b, statistic=median_like, n_boot=300, paired=paired)
+        assert c.test == test and c.p_value < 0.01 and c.low < c.delta < c.high
+        same = stats.difference(base=a, other=a.copy(), statistic=median_like, n_boot=300, paired=paired)
+        assert same.delta == 0 and same.p_value == pytest.approx(1.0)
 
 
 def test_shapes_are_checked() -> None:
     with pytest.raises(ValueError, match="same"):
-        stats.paired_test(base=np.ones((2, 3)), other=np.ones((2, 4)))
+        stats.difference(base=np.ones((2, 3)), other=np.ones((2, 4)), paired=False)
+    with pytest.raises(ValueError, match="same seeds"):
+        stats.difference(base=np.ones((2, 3)), other=np.ones((3, 3)), paired=True)
     with pytest.raises(ValueError, match="level"):
         stats.interval_from_moments(stats.mean_moments([np.ones((2, 3))]), level=1.5)
 
@@ -141,26 +135,31 @@ def _world(rng: np.random.Generator, *, reps: int, seeds: int, mu: float, diffic
 
 @pytest.mark.parametrize("seeds", [2, 3, 5])
 def test_simulated_type_one_error_and_power(seeds: int) -> None:
-    """Under a true null (two rows, same difficulty per query, independent seeds) the test rejects
-    at alpha 0.05 at its nominal rate; 10,000 / 4,000 / 4,000 replicates (binomial SE 0.002-0.0035).
+    """Under a true null (two rows, same difficulty per query, independent seeds) the report's tests reject
+    at alpha 0.05 at their nominal rate; 10,000 / 4,000 / 4,000 replicates (binomial SE 0.002-0.0035).
 
-    Measured (these seeds): type-I 0.038 / 0.043 / 0.044 for 2 / 3 / 5 seeds per row (0.039 with 20,000
-    replicates at 2 seeds: slightly conservative by design, see orchestrator/stats.py); power against
-    a 5-point R@1 gain, 300 queries: 0.14 / 0.29 / 0.55. (The former test on seed-averaged hits had
-    0.087 type-I at 3 seeds.) Power is low with 2-3 seeds because the seed std of 2 points alone
-    gives the difference of two 2-seed means an SD of 2 points, plus the per-seed binomial noise.
+    Measured (these seeds), paired t / Welch-type t: type-I 0.038 / 0.034, 0.049 / 0.041, 0.047 / 0.046
+    for 2 / 3 / 5 seeds per row (the Welch df is slightly conservative at 2 seeds with equal variances:
+    tests/orchestrator/test_stats_difference.py); power against a 5-point R@1 gain, 300 queries: paired
+    0.077 / 0.20 / 0.46, Welch 0.10 / 0.27 / 0.54. The pooled-df test these replace had 0.14 / 0.29 / 0.55 here
+    but 0.058-0.074 type-I when the rows' seed variances differ. Power is low with 2-3 seeds because the seed
+    std of 2 points alone gives the difference of two 2-seed means an SD of 2 points, plus the binomial noise.
     """
     reps = {2: 10_000, 3: 4_000, 5: 4_000}[seeds]  # 2 seeds sit nearest the window's edge: more replicates
     rng = np.random.default_rng(100 + seeds)
     base, difficulty = _world(rng, reps=reps, seeds=seeds, mu=0.45)
     same, _ = _world(rng, reps=reps, seeds=seeds, mu=0.45, difficulty=difficulty)
     better, _ = _world(rng, reps=reps, seeds=seeds, mu=0.45, difficulty=difficulty, effect=0.05)
-    _, p_null = stats.paired_test_from_moments(stats.mean_moments([base, same]))
-    _, p_alt = stats.paired_test_from_moments(stats.mean_moments([base, better]))
-    type_one, power = float(np.mean(p_null < 0.05)), float(np.mean(p_alt < 0.05))
-    print(f"seeds={seeds}: type-I {type_one:.4f}, power(5 points) {power:.3f}")
-    assert 0.035 <= type_one <= 0.065
-    assert power > {2: 0.08, 3: 0.2, 5: 0.45}[seeds]  # a floor under the measured value, not the claim
+    for paired in (True, False):
+        def p_of(other: np.ndarray, paired: bool = paired) -> np.ndarray:
+            m = stats.paired_moments(base=base, other=other) if paired else stats.mean_moments([base, other])
+            return stats.difference_from_moments(m, paired=paired)[3]
+
+        type_one, power = float(np.mean(p_of(same) < 0.05)), float(np.mean(p_of(better) < 0.05))
+        print(f"seeds={seeds} paired={paired}: type-I {type_one:.4f}, power(5 points) {power:.3f}")
+        assert (0.03 if seeds == 2 and not paired else 0.035) <= type_one <= 0.065
+        floor = {True: {2: 0.06, 3: 0.15, 5: 0.4}, False: {2: 0.08, 3: 0.2, 5: 0.45}}[paired]
+        assert power > floor[seeds]  # a floor under the measured value, not the claim
 
 
 @pytest.mark.parametrize("seeds", [2, 3, 5])
