@@ -191,8 +191,9 @@ def inspect(
     sequence: Annotated[str | None, typer.Option("--sequence", help="Sequence (default: the first val/test one).")] = None,
     frame: Annotated[int | None, typer.Option("--frame", help="Frame (default: the sequence's first query).")] = None,
 ) -> None:
-    """A picture of one frame: its image, its submap from above (colour = height), the trajectory with
-    query/database marks and its positives."""
+    """A picture of one frame: its image, its submap from above and the trajectory with its positives.
+
+    The submap is coloured by height; the trajectory marks queries, database frames and the frame's positives."""
     from orchestrator.data.preview import render_preview
     from orchestrator.errors import UserError
     from orchestrator.preflight import check_output_file
