@@ -51,8 +51,28 @@ def check_data(path: str | Path) -> PreparedDataset:
 
     root = Path(path)
     if not root.is_dir():
-        raise DataError(f"data.path {str(path)!r}: no such folder (create it with `i2ploc data synth`)")
+        raise DataError(f"data.path {str(path)!r}: no such folder (create it with {synth_command(path)})")
     return open_dataset(root)
+
+
+def synth_command(path: str | Path) -> str:
+    """The command that makes a prepared dataset at `path` (quoted for the one-line hints)."""
+    return f"`i2ploc data synth --out {path}`"
+
+
+def missing_data(cfgs: Iterable[RunConfig]) -> list[str]:
+    """One warning line per data folder the configs read that holds no prepared dataset yet (for
+    `study plan`, which runs nothing and so checks nothing else); [] when every folder is there."""
+    counts: dict[str, int] = {}
+    for cfg in cfgs:
+        counts[cfg.data.path] = counts.get(cfg.data.path, 0) + 1
+    lines = []
+    for path, n in counts.items():
+        if not (Path(path) / "dataset.yaml").is_file():
+            what = "no such folder" if not Path(path).exists() else "no dataset.yaml in it"
+            lines.append(f"data.path {path!r} of {n} run(s): {what}; `study run` needs it (create it with "
+                         f"{synth_command(path)})")
+    return lines
 
 
 def check_train_batches(cfg: RunConfig, *, dataset: PreparedDataset) -> None:

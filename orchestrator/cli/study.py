@@ -108,6 +108,10 @@ def plan(name: NameArg, storage: StorageOpt = None, workers: WorkersOpt = None, 
     eta = "unknown (nothing finished yet)" if left is None else _hms(left)
     stdout_console.print(f"{len(entries)} runs: " + ", ".join(f"{v} {k}" for k, v in counts.items())
                          + f"; estimated time left with {workers or 1} worker(s): {eta}")
+    from orchestrator.preflight import missing_data
+
+    for line in missing_data([e.run.config for e in entries if e.state != "done"]):  # plan runs nothing: say so
+        console.print(f"[yellow]warning:[/] {escape(line)}", highlight=False, soft_wrap=True)
 
 
 def plan_table(s: st.Study, entries: list[st.PlanEntry]) -> Table:

@@ -79,7 +79,8 @@ def open_dataset(root: Path) -> PreparedDataset:
     root = Path(root)
     meta_path = root / "dataset.yaml"
     if not meta_path.is_file():
-        raise DataError(f"{meta_path}: missing (not a prepared dataset; run `i2ploc data synth` or `data prepare`)")
+        raise DataError(f"{meta_path}: missing (not a prepared dataset; create it with `i2ploc data synth --out "
+                        f"{root}` or `i2ploc data prepare ... --out {root}`)")
     try:
         # The project's strict reader: the safe loader, no key given twice, aliases bounded.
         meta = yaml.load(meta_path.read_text(encoding="utf-8"), Loader=StrictSafeLoader)  # noqa: S506
