@@ -7,6 +7,7 @@ output, `-w/--workers` processes. Nothing heavy is imported here: `i2ploc --help
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 from collections.abc import Sequence
@@ -116,6 +117,19 @@ def group(*, help: str) -> typer.Typer:  # noqa: A002 (typer's name)
     app = typer.Typer(help=help, invoke_without_command=True)
     app.callback()(show_help_without_command)
     return app
+
+
+# The parameters a synthetic world was generated with, beside its prepared dataset: `i2ploc demo`
+# reuses a data/demo only when it is this version's demo world, whether `demo` itself or the
+# README's `data synth --out data/demo` made it.
+WORLD_STAMP = "demo-world.json"
+
+
+def world_stamp(*, preset: str, seed: int, layout: dict[str, Any], panorama: str = "rendered") -> str:
+    # The keys of the first version's stamp (a data/demo of the same world stays valid); the panorama
+    # mode only when it is not the default one.
+    extra = {} if panorama == "rendered" else {"panorama": panorama}
+    return json.dumps({"preset": preset, "seed": seed, **layout, **extra}, sort_keys=True)
 
 
 def print_error(message: str) -> None:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.table import Table
 
-from orchestrator.cli.common import Preset, QuietOpt, group, quiet_logging
+from orchestrator.cli.common import WORLD_STAMP, Preset, QuietOpt, group, quiet_logging, world_stamp
 from orchestrator.data.layout import DEFAULT_LAYOUT, WorldLayout
 from orchestrator.log import stdout_console
 
@@ -60,6 +60,7 @@ def synth(
     2 long test worlds (one urban, one highway each)."""
     from orchestrator.data.synth import synthesize
     from orchestrator.preflight import check_writable
+    from orchestrator.util import atomic_write
 
     quiet_logging(quiet)
     check_writable(out, what=f"--out {out}")
@@ -67,6 +68,9 @@ def synth(
                          train_spacing=train_spacing)
     summary = synthesize(out=out, preset=preset.value, seed=seed, prepare=not raw_only, panorama=panorama.value,
                          overwrite=overwrite, workers=workers, **layout.synth_kwargs())
+    if summary.prepared:  # what `i2ploc demo` compares before it reuses a folder (see common.world_stamp)
+        atomic_write(Path(out) / WORLD_STAMP, world_stamp(preset=preset.value, seed=seed, layout=layout.synth_kwargs(),
+                                                          panorama=panorama.value))
     stdout_console.print(synth_table(summary))
 
 

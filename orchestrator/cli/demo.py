@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Annotated
@@ -11,7 +10,7 @@ import typer
 
 from orchestrator.cli import report as report_cli
 from orchestrator.cli import study as study_cli
-from orchestrator.cli.common import DevicesOpt, QuietOpt, SetOpt, quiet_logging
+from orchestrator.cli.common import WORLD_STAMP, DevicesOpt, QuietOpt, SetOpt, quiet_logging, world_stamp
 from orchestrator.data.layout import DEFAULT_LAYOUT
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
@@ -28,12 +27,8 @@ SYNTH_LAYOUT = DEFAULT_LAYOUT
 SYNTH_SEED = 0
 
 
-WORLD_STAMP = "demo-world.json"  # the parameters data/demo was generated with
-
-
 def _world_stamp() -> str:
-    # The same keys as the first version's stamp, so a data/demo of the same world stays valid.
-    return json.dumps({"preset": SYNTH_PRESET, "seed": SYNTH_SEED, **SYNTH_LAYOUT.synth_kwargs()}, sort_keys=True)
+    return world_stamp(preset=SYNTH_PRESET, seed=SYNTH_SEED, layout=SYNTH_LAYOUT.synth_kwargs())
 
 
 def demo(
