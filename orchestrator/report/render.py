@@ -316,7 +316,7 @@ _DROP_ORDER = ("params", "time/run", "paper", "epoch", "test", "marks", "other m
 
 
 def _rich(report: Report, *, width: int | None = None) -> Any:
-    from rich.console import Console, Group
+    from rich.console import Group
     from rich.markup import escape
     from rich.table import Table
     from rich.text import Text
@@ -327,29 +327,52 @@ def _rich(report: Report, *, width: int | None = None) -> Any:
     keep = list(range(len(heads)))
     dropped: list[str] = []
 
+    # In a narrow terminal cells wrap at spaces ("37.1 ±" / "1.8"), never inside a number: every column is at
+    # least as wide as its longest word (a p-value, an interval bound, the header's).
+    min_width = [max((len(w) for text in (heads[i], *(row[i] for row in rows))
+                      for w in text.replace("\x00B", "").replace("\x00E", "").split()), default=1)
+                 for i in range(len(heads))]
+
+    def needed() -> int:  # the narrowest the table can be: each column, its padding (2) and a rule (1), one more rule
+        return sum(min_width[i] + 3 for i in keep) + 1
+
+    def plain(text: str) -> str:
+        return text.replace("\x00B", "").replace("\x00E", "")
+
+    natural = [max(len(plain(t)) for t in (heads[i], *(row[i] for row in rows))) for i in range(len(heads))]
+
+    def fixed_widths() -> dict[int, int]:
+        """Widths that fit `width` exactly when the natural ones do not: every column its longest word, then
+        the space left given out column by column up to each one's natural width (rich's own collapse can
+        squeeze a column below its longest word and cut the table at the terminal's edge)."""
+        if width is None or sum(natural[i] + 3 for i in keep) + 1 <= width:
+            return {}
+        out = {i: min_width[i] for i in keep}
+        spare = width - needed()
+        for i in keep:
+            extra = min(spare, natural[i] - out[i])
+            out[i] += extra
+            spare -= extra
+        return out
+
     def build(caption: str) -> Any:
         table = Table(title=_title(report).replace(": ", " — ", 1), caption=caption, caption_justify="left")
+        widths = fixed_widths()
         for i in keep:
-            # In a narrow terminal cells wrap at spaces ("37.1 ±" / "1.8"), never inside a number: every
-            # column is at least as wide as its longest word (a p-value, an interval bound, the header's).
-            words = [w for text in (heads[i], *(row[i] for row in rows)) for w in text.replace("\x00B", "").replace(
-                "\x00E", "").split()]
-            table.add_column(heads[i], justify="left" if i == 0 else "right",
-                             min_width=max(map(len, words), default=1))
+            table.add_column(heads[i], justify="left" if i == 0 else "right", min_width=min_width[i],
+                             width=widths.get(i))
         for row in rows:
             # "[12.1, 15.3]" and row names are text, not markup: escape first, then bold the sentinels
             table.add_row(*(escape(row[i]).replace("\x00B", "[bold]").replace("\x00E", "[/bold]") for i in keep))
         return table
 
     if width is not None:
-        console = Console(width=width)
         for group in _DROP_ORDER:
-            if console.measure(build("")).minimum <= width:
+            if needed() <= width:
                 break
-            cols = groups.get(group, [])
-            if cols:
-                keep = [i for i in keep if i not in cols]
-                dropped += [heads[i] for i in cols]
+            cols = [i for i in groups.get(group, []) if i in keep]
+            keep = [i for i in keep if i not in cols]
+            dropped += [heads[i] for i in cols]
     caption = "\n".join(_footer(report))
     table = build(caption)
     if not dropped:

@@ -357,3 +357,22 @@ def test_intervals_stay_inside_the_metrics_range(study: Study) -> None:
     assert raw.low < 0 and raw.high > 1
     cell = _row(rp.compute_report(study, results=results, metrics=("test/recall@1",)), "none").cells["test/recall@1"]
     assert cell.ci == (0.0, 1.0) and cell.mean == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("width", [60, 80, 120, 400])
+def test_rich_table_fits_the_width_and_names_the_columns_it_leaves_out(table: rp.Report, width: int) -> None:
+    from rich.console import Console
+
+    console = Console(width=width, record=True)
+    console.print(rp.render(table, fmt="rich", width=width))
+    text = console.export_text()
+    lines = text.splitlines()
+    assert max(len(line) for line in lines) <= width and "…" not in text
+    row = _row(table, "Attn+Euc")
+    lo, hi = (x * 100 for x in row.delta_ci)
+    assert {f"[{lo:+.1f},", f"{hi:+.1f}]", "ΔR@1"} <= set(text.split())  # Delta and its interval always shown
+    left_out = [line for line in lines if line.startswith("left out to fit")]
+    if width >= 400:
+        assert not left_out and "params" in text and "time/run" in text
+    else:
+        assert left_out and "params" in " ".join(lines[lines.index(left_out[0]):])

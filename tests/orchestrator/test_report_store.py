@@ -126,3 +126,65 @@ def test_cli_report_by_sequence_and_run_ids_in_csv(ws, monkeypatch: pytest.Monke
     md = capsys.readouterr().out
     assert f"- none: {ids[('none', 0)]} (seed 0, epoch 3), {ids[('none', 1)]} (seed 1, epoch 0)" in md
     assert "max F1: the paper's definition" in md and "| epoch |" in md
+
+
+# --------------------------------------------------------------------------- issue 22 item 14, issue 21 item 1
+@pytest.mark.parametrize("columns", [80, 120])
+def test_cli_rich_table_fits_the_terminal_and_names_what_it_left_out(ws, columns: int) -> None:
+    """Through the installed program with COLUMNS set (piped: no terminal): no line wider than the terminal,
+    Delta, its interval and p always shown, and a note naming every column left out."""
+    root, _ = ws
+    res = run_i2ploc("report", "store", cwd=root, env={"COLUMNS": str(columns)})
+    assert res.code == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert max(len(line) for line in lines) <= columns
+    head = "\n".join(lines[:6])  # header cells wrap at spaces ("p" over "(Holm)")
+    assert "ΔR@1" in head and "(Holm)" in head and "Δ 95%" in head
+    # the rows' Delta interval is whole (wrapped at spaces only, never cut)
+    assert "…" not in res.stdout
+    note = next(line for line in lines if line.startswith("left out to fit"))
+    assert f"left out to fit {columns} columns: " in note and "params" in note
+
+
+def test_cli_json_has_delta_intervals_tests_and_the_design(ws) -> None:
+    root, ids = ws
+    res = run_i2ploc("report", "store", "-f", "json", cwd=root)
+    assert res.code == 0, res.stderr
+    import json
+
+    (table,) = json.loads(res.stdout)
+    rows = {r["row"]: r for r in table["rows"]}
+    attn = rows["attn"]
+    assert attn["test"] == "welch-t" and attn["delta_ci"][0] < attn["cells"]["test/recall@1"]["delta"] < \
+        attn["delta_ci"][1]
+    assert attn["run_ids"] == [ids[("attn", 0)], ids[("attn", 1)]] and rows["none"]["baseline"] is True
+    assert table["design"]["seeds"] == 2 and table["design"]["mde"] > 0
+    assert table["no_positive"] == load_study("store").runs[0].config.eval.no_positive
+    assert rows["none"]["params"] is None  # runs without recorded counts: none, and no model built for them
+    assert any(n.startswith("Δ: test/recall@1 of the row minus 'none', as an expected value") for n in table["notes"])
+
+
+def test_cli_report_imports_no_torch(ws) -> None:
+    """`i2ploc report` builds no model and imports neither torch nor timm (checked in the process itself)."""
+    import subprocess
+    import sys
+
+    root, _ = ws
+    probe = ("import sys\nfrom orchestrator.cli.main import main\nsys.argv = ['i2ploc', 'report', 'store', '-f', 'md']\n"
+             "try:\n    main()\nexcept SystemExit as e:\n    code = e.code\nelse:\n    code = 0\n"
+             "loaded = [m for m in ('torch', 'timm', 'models.i2ploc') if m in sys.modules]\n"
+             "print('LOADED', code, ','.join(loaded) or '-', file=sys.stderr)\n")
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{root / 'mlruns' / 'mlflow.db'}"}
+    proc = subprocess.run([sys.executable, "-c", probe], cwd=root, env=env, capture_output=True, text=True, timeout=120)
+    line = next(x for x in proc.stderr.splitlines() if x.startswith("LOADED"))
+    assert line == "LOADED 0 -", proc.stderr[-2000:]
+    assert "| attn |" in proc.stdout  # the table was made
+
+
+def test_recorded_parameter_counts_fill_the_params_column(ws) -> None:
+    study = load_study("store")
+    results = [rp.RunResult(**{**r.__dict__, "tags": {**r.tags, tags.PARAMS_TRAINABLE: "1234567"}})
+               for r in rp.load_results(study)]
+    table = rp.compute_report(study, results=results, n_boot=50)
+    assert {r.params for r in table.rows} == {1234567}
+    assert "| 1.23 M |" in rp.render(table, fmt="md")
