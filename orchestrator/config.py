@@ -134,7 +134,10 @@ class TrainConfig(Section):
 class EvalConfig(Section):
     positive_radius: float = Field(20.0, gt=0)  # metres, planar, inclusive
     recall_at: tuple[Annotated[int, Field(ge=1)], ...] = (1, 5, 10, 15, 20)
-    no_positive: Literal["exclude", "fail"] = "exclude"  # queries without positive: excluded / failures
+    # Queries without a positive within the radius: failures (the paper's Recall@N divides by every
+    # query, DATA_AND_PROTOCOL.md) or left out of the denominator. The default moved from exclude to
+    # fail, which moved every default config's hash; a config that says `exclude` keeps its old one.
+    no_positive: Literal["exclude", "fail"] = "fail"
     # max F1: the paper's definition (top-1 judged alone, accept when similarity > threshold) or the
     # place-recognition convention (a rejected query with any positive is a miss); orchestrator/evaluate.py
     f1: Literal["paper", "place_recognition"] = "paper"
@@ -179,7 +182,10 @@ _RUN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "data": {"num_points": 2048, "workers": 0, "augment_yaw": False, "color_jitter": 0.0},
         "train": {"epochs": 10, "batch_size": 16, "grad_accum": 1, "optimizer": "adamw", "lr_image": 1e-3,
                   "lr_point": 1e-3, "lr_aggregator": 2e-3, "weight_decay": 0.01, "weight_decay_aggregator": 0.01,
-                  "warmup_epochs": 1, "warmup_start_lr": 1e-4, "min_lr": 1e-5, "log_every": 5},
+                  "warmup_epochs": 1, "warmup_start_lr": 1e-4, "min_lr": 1e-5, "log_every": 5,
+                  # fp32 on every machine: `auto` trains in bf16 on a CPU with AMX and gives another table
+                  # there (issue 21: the demo's best row R@1 48.4 in bf16 vs 51.7 in fp32 on an AMD CPU)
+                  "precision": "fp32"},
         "eval": {"batch_size": 64},
     },
 }

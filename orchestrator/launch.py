@@ -98,7 +98,8 @@ def finished_hashes(study: Study, *, warn: bool = False) -> set[str]:
 
 def _warn_changed_data(study: Study, stale: int) -> None:
     if stale:
-        log.warning("%d finished run(s) of %s trained on data that has changed since (dataset digest): "
+        log.warning("%d finished run(s) of %s trained on data that has changed since (dataset digest) or in another "
+                    "precision than their config trains in here (tag i2ploc.precision): "
                     "they no longer count as done and run again", stale, study.name)
 
 

@@ -327,7 +327,8 @@ def _done_else_fresh_start(job: Job, *, spec: StudyWorkerSpec) -> bool:
     stale = [r.run_id for r in runs if not data.current_run(r)]
     run_dir = Path(spec.checkpoints) / spec.study / job.config_hash
     if stale and run_dir.exists():
-        log.warning("run %s: its earlier attempt(s) %s trained on data that has changed since: starting afresh",
+        log.warning("run %s: its earlier attempt(s) %s trained on data that has changed since (or in another "
+                    "precision than the config trains in here): starting afresh",
                     job.config_hash, ", ".join(stale))
         shutil.rmtree(run_dir)
     return False

@@ -4,11 +4,13 @@
 #                  1 positive <= 20 m, drawn afresh every epoch)
 #   SCNN-Contrast  the same encoders with InfoNCE (the paper's test that the contrastive loss helps)
 #   LIP-Loc        two CNN encoders (camera image | LiDAR range image), soft-target CLIP loss, T = 1
-# CPU scale: tiny preset widths and a fixed number of epochs per row (deterministic: a wall-clock budget
-# would make the table depend on the machine's load), sized so that no row costs more than ~7 minutes of
-# one core: an AE-Spherical tuple is 7 frames, so its epochs draw 384 tuples (a quarter of the queries,
-# afresh every epoch: loss.triplet_anchors), and the baselines' encoders cost ~3-5x the tiny ViTs per
-# frame. The baselines read the FPS centres as their cloud (group_size 1; PointNetVLAD as published takes
+# CPU scale: tiny preset widths and the same training budget for every row, 4 epochs (base.train.epochs;
+# the table compares methods, not budgets: before, the baselines had 3-4 epochs and SaliencyI2PLoc 10).
+# Epochs, not a wall-clock budget: that would make the table depend on the machine's load. An
+# AE-Spherical tuple is 7 frames, so its epochs draw 384 tuples (a quarter of the queries, afresh every
+# epoch: loss.triplet_anchors); the baselines' encoders cost ~3-5x the tiny ViTs per frame. Estimated from
+# the per-epoch times of BENCHMARKS.md: AE-Spherical ~7.6 min of one core per run, LIP-Loc ~5.5,
+# SCNN-Contrast ~4.3, SaliencyI2PLoc ~1.3; ~20 min wall with 2 workers. The baselines read the FPS centres as their cloud (group_size 1; PointNetVLAD as published takes
 # 4096 points, here 2048). LIP-Loc's encoder is the CPU-sized ResNet-18 of the tiny preset (the
 # paper's: ResNet-50 or ViT-S/16, `model.lip_encoder`), and it sees the panorama: the synthetic world has
 # no perspective camera, while the paper compares LIP-Loc on the perspective camera (image_00).
@@ -22,7 +24,7 @@
 #   AE-Spherical-published:
 #     model: {family: ae_spherical, group_size: 1, point_tokens: 2048}
 #     loss: {kind: triplet, triplet_anchors: 384}
-#     train: {recipe: ae_spherical, batch_size: 4, epochs: 3}
+#     train: {recipe: ae_spherical, batch_size: 4}
 #   ae_spherical = the image side (SphereResNet, SE, NetVLAD) by SGD lr 0.005, momentum 0.999, dampening 0.8,
 #   weight decay 1e-3, StepLR 5 / 0.5; the point side (PointNetVLAD, Loupe) by its own Adam lr 1e-4, StepLR
 #   2 / 0.8; no warm-up. SCNN-Contrast: the same recipe (METHOD.md names only its loss as different).
@@ -31,24 +33,23 @@
 #   model.point_tokens 4096 for AE-Spherical. LIP-Loc has no recipe: METHOD.md gives no optimiser for it
 #   (its loss, clip_soft at T = 1, is as published below); per-side rates and AdamW express one if known.
 name: paper-baselines
-description: "Paper Tab. 2: SaliencyI2PLoc (full, 1/4) vs AE-Spherical, SCNN-Contrast and LIP-Loc, each with its own loss (tiny preset, synthetic world)"
+description: "Paper Tab. 2: SaliencyI2PLoc (full, 1/4) vs AE-Spherical, SCNN-Contrast and LIP-Loc, each with its own loss, every row 4 epochs (tiny preset, synthetic world)"
 base:
   preset: tiny
   data: {path: data/synth}
+  train: {epochs: 4}  # every row: the same training budget
 seeds: [0, 1]
 baseline: SaliencyI2PLoc
 rows:
   AE-Spherical:
     model: {family: ae_spherical, group_size: 1, point_tokens: 2048}
     loss: {kind: triplet, triplet_anchors: 384}
-    train: {batch_size: 4, epochs: 3}  # tuples of 7 frames: 28 frames per step
+    train: {batch_size: 4}  # tuples of 7 frames: 28 frames per step
   SCNN-Contrast:
     model: {family: ae_spherical, group_size: 1, point_tokens: 2048}
-    train: {epochs: 4}
   LIP-Loc:
     model: {family: lip_loc, group_size: 1, point_tokens: 2048}
     loss: {kind: clip_soft, temperature: 1.0}
-    train: {epochs: 3}
   SaliencyI2PLoc-quarter: {data.train_frames: quarter}
   SaliencyI2PLoc: {}
 reference:

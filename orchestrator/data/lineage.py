@@ -20,6 +20,7 @@ import yaml
 
 from orchestrator import tags as T
 from orchestrator.config import DataConfig
+from orchestrator.machine import resolved_precision
 
 SPLIT_FILE = "dataset.yaml"
 INDEX_FILE = "index.csv"
@@ -69,23 +70,35 @@ def describe(data: DataConfig) -> DatasetLineage:
 
 
 class CurrentDigests:
-    """The digests of prepared datasets as they are now, each folder read once (per instance).
+    """What a finished run must match to count as done here: its data as it is now, and the
+    precision its config trains in on this machine. Each folder is read once (per instance).
 
-    A finished run counts as done only when it trained on the data its config names *as that data is
-    now*: the digest it recorded (`RunSummary.data_digest`) equals the folder's current one. Unknown on
-    either side (a run that logged no dataset, a folder without dataset.yaml, a hash not in `paths`)
-    counts as the same data, so only a digest that changed - data regenerated or re-prepared in place
-    - marks a run as trained on other data, and it runs again.
+    Data: the digest a run recorded (`RunSummary.data_digest`) equals the folder's current one.
+    Unknown on either side (a run that logged no dataset, a folder without dataset.yaml, a hash not
+    in `paths`) counts as the same data, so only a digest that changed - data regenerated or
+    re-prepared in place - marks a run as trained on other data, and it runs again.
+
+    Precision: the precision a run recorded (tag `i2ploc.precision`) equals what its config's
+    `train.precision` resolves to here (orchestrator.machine: `auto` is bf16 on a CPU with native
+    bf16 units or a bf16 GPU, fp32 elsewhere), so a bf16 run never counts as done for a config
+    that trains in fp32 here, and a report never pools the two under one hash. A run without the
+    tag (recorded before it existed), a hash not in `precisions`, or a machine that cannot tell,
+    counts as what it was tagged: it passes.
     """
 
-    def __init__(self, paths: Mapping[str, str | Path] | None = None) -> None:
+    def __init__(self, paths: Mapping[str, str | Path] | None = None, *,
+                 precisions: Mapping[str, str] | None = None) -> None:
         self.paths = dict(paths or {})  # config hash -> the data folder its config names
+        self.precisions = dict(precisions or {})  # config hash -> its config's train.precision
         self._by_path: dict[Path, str | None] = {}
+        self._resolved: dict[str, str | None] = {}
 
     @classmethod
     def for_runs(cls, runs: Iterable[Any]) -> CurrentDigests:
-        """For planned runs or queued jobs (`config_hash`, `config.data.path`)."""
-        return cls({r.config_hash: r.config.data.path for r in runs})
+        """For planned runs or queued jobs (`config_hash`, `config.data.path`, `config.train.precision`)."""
+        runs = list(runs)
+        return cls({r.config_hash: r.config.data.path for r in runs},
+                   precisions={r.config_hash: r.config.train.precision for r in runs})
 
     def of(self, path: str | Path) -> str | None:
         root = Path(path).resolve()
@@ -96,8 +109,27 @@ class CurrentDigests:
                 self._by_path[root] = None
         return self._by_path[root]
 
-    def current_run(self, run: Any) -> bool:
+    def expected_precision(self, config_hash: str) -> str | None:
+        """What the config of `config_hash` trains in here; None when unknown."""
+        setting = self.precisions.get(config_hash)
+        if setting is None:
+            return None
+        if setting not in self._resolved:
+            self._resolved[setting] = resolved_precision(setting)
+        return self._resolved[setting]
+
+    def same_data(self, run: Any) -> bool:
         """Whether a tracked run (its config-hash tag, `data_digest`) trained on its folder's data as it is now."""
         path = self.paths.get(run.tags.get(T.CONFIG_HASH, ""))
         now = None if path is None else self.of(path)
         return run.data_digest is None or now is None or run.data_digest == now
+
+    def same_precision(self, run: Any) -> bool:
+        """Whether a tracked run trained in the precision its config resolves to here (untagged: yes)."""
+        recorded = run.tags.get(T.PRECISION)
+        expected = self.expected_precision(run.tags.get(T.CONFIG_HASH, ""))
+        return not recorded or expected is None or recorded == expected
+
+    def current_run(self, run: Any) -> bool:
+        """Whether a tracked run counts as done here: same data as now and the precision its config trains in here."""
+        return self.same_data(run) and self.same_precision(run)

@@ -7,12 +7,13 @@ from __future__ import annotations
 import logging
 import time
 from contextlib import nullcontext
-from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call
+
+from orchestrator.machine import cpu_has_native_bf16
 
 log = logging.getLogger(__name__)
 
@@ -29,16 +30,9 @@ def resolve_device(name: str | None) -> torch.device:
 
 
 def bf16_pays_on_cpu() -> bool:
-    """Whether CPU bf16 autocast is the measured-faster choice on this CPU.
-
-    Rule (benchmarks/bench_precision.py): bf16 pays only where the CPU has native bf16 matrix
-    units (AMX-BF16 or AVX512-BF16); without them PyTorch emulates bf16 and a step is slower.
-    """
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return " amx_bf16" in flags or " avx512_bf16" in flags
+    """Whether CPU bf16 autocast is the measured-faster choice on this CPU (native bf16 units;
+    the rule lives torch-free in orchestrator.machine, where the launcher reads it too)."""
+    return cpu_has_native_bf16()
 
 
 def resolve_precision(precision: str, *, device: torch.device) -> str:

@@ -23,6 +23,13 @@ PINNED = [
 ]
 
 
+# Defaults changed since by issue 21 (eval.no_positive exclude -> fail; the tiny preset's train.precision
+# auto -> fp32): the configs of those runs say their old values, and keep their hashes.
+BEFORE_ISSUE_21 = {"eval.no_positive": "exclude"}
+TINY_BEFORE_ISSUE_21 = {**BEFORE_ISSUE_21, "train.precision": "auto"}
+
+
 @pytest.mark.parametrize(("preset", "overrides", "expected"), PINNED)
 def test_existing_config_hashes_do_not_move(preset: str, overrides: dict, expected: str) -> None:
-    assert config_hash(resolve_config(preset=preset, overrides=overrides)) == expected
+    old = TINY_BEFORE_ISSUE_21 if preset == "tiny" else BEFORE_ISSUE_21
+    assert config_hash(resolve_config(preset=preset, overrides={**old, **overrides})) == expected

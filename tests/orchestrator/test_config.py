@@ -142,3 +142,22 @@ def test_switches_still_take_booleans_and_numbers_keep_their_hash() -> None:
     same = resolve_config(preset="tiny", overrides={"train.lr_image": 1.0, "data.augment_yaw": True,
                                                     "eval.diagnostics": False, "train.compile": True})
     assert config_hash(cfg) == config_hash(same)
+
+
+# Issue 21 moved two defaults: eval.no_positive exclude -> fail (the paper's denominator), every preset;
+# the tiny preset's train.precision auto -> fp32 (the same table on every CPU). The defaults' hashes
+# moved (pinned here, computed at the change); a config that names the old values keeps its old hash.
+NEW_DEFAULT_HASHES = {"tiny": "a304a7947bca", "small": "21bdd4953057", "paper": "e28ac9110012"}
+OLD_HASHES = {"tiny": ("f618dd54b682", {"eval.no_positive": "exclude", "train.precision": "auto"}),
+              "small": ("44e0066700da", {"eval.no_positive": "exclude"}),
+              "paper": ("f463c84fbc23", {"eval.no_positive": "exclude"})}
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_protocol_defaults_and_their_hashes(preset: str) -> None:
+    cfg = resolve_config(preset=preset)
+    assert cfg.eval.no_positive == "fail"
+    assert cfg.train.precision == ("fp32" if preset == "tiny" else "auto")
+    assert config_hash(cfg) == NEW_DEFAULT_HASHES[preset]
+    old_hash, old_values = OLD_HASHES[preset]
+    assert config_hash(resolve_config(preset=preset, overrides=old_values)) == old_hash

@@ -85,15 +85,17 @@ def test_default_configs_keep_one_optimiser_and_their_hashes() -> None:
     sgd = opt.parts["main"]
     assert type(sgd) is torch.optim.SGD and sgd.defaults["dampening"] == 0.0 and sgd.defaults["momentum"] == 0.9
     # The hashes of the configs written before the per-side / StepLR / recipe keys (computed by the code
-    # at a884f6c, before they existed): finished runs keep their identity.
-    assert config_hash(resolve_config(preset="tiny")) == "f618dd54b682"
-    assert config_hash(resolve_config(preset="paper")) == "f463c84fbc23"
-    assert config_hash(resolve_config(preset="tiny", overrides={"train.optimizer": "adamw", "train.seed": 3})) \
+    # at a884f6c, before they existed): finished runs keep their identity. Those configs say the
+    # defaults that issue 21 changed since (eval.no_positive, the tiny preset's train.precision).
+    old = {"eval.no_positive": "exclude", "train.precision": "auto"}
+    assert config_hash(resolve_config(preset="tiny", overrides=old)) == "f618dd54b682"
+    assert config_hash(resolve_config(preset="paper", overrides={"eval.no_positive": "exclude"})) == "f463c84fbc23"
+    assert config_hash(resolve_config(preset="tiny", overrides={**old, "train.optimizer": "adamw", "train.seed": 3})) \
         == "f7823db9426c"
     # a new key set to its default leaves the hash; set otherwise (or a recipe) it changes it
-    same = resolve_config(preset="tiny", overrides={"train.schedule": "cosine", "train.point_optimizer": "shared"})
+    same = resolve_config(preset="tiny", overrides={**old, "train.schedule": "cosine", "train.point_optimizer": "shared"})
     assert config_hash(same) == "f618dd54b682"
-    assert config_hash(resolve_config(preset="tiny", overrides={"train.dampening": 0.5})) != "f618dd54b682"
+    assert config_hash(resolve_config(preset="tiny", overrides={**old, "train.dampening": 0.5})) != "f618dd54b682"
 
 
 def test_recipe_sits_between_the_preset_and_explicit_keys() -> None:
@@ -197,8 +199,8 @@ def test_paper_baselines_documents_an_as_published_row_that_resolves_and_keeps_i
     study = parse_study(raw, path=path)
     published = study.runs_of("AE-Spherical-published")[0].config
     assert published.train.recipe == "ae_spherical" and published.train.point_optimizer == "adam"
-    # the study's CPU scale: the AE row's epochs, tuples per epoch and batch; no wall-clock budget
-    assert (published.train.epochs, published.train.batch_size, published.train.max_minutes) == (3, 4, None)
+    # the study's CPU scale: every row's epochs (base), the AE row's tuples per epoch and batch; no wall-clock budget
+    assert (published.train.epochs, published.train.batch_size, published.train.max_minutes) == (4, 4, None)
     assert published.loss.triplet_anchors == 384
     # the CPU-scale rows train as before: the tiny preset's AdamW + cosine, one optimiser
     for name in ("AE-Spherical", "SCNN-Contrast", "LIP-Loc", "SaliencyI2PLoc-quarter", "SaliencyI2PLoc"):
