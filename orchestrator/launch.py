@@ -24,6 +24,7 @@ from orchestrator import tracking
 from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN
 from orchestrator.data.lineage import CurrentDigests
+from orchestrator.stop import signal_name
 from orchestrator.storage import default_journal_path, open_storage
 from orchestrator.study import PlanEntry, RunRecord, Study, make_plan
 
@@ -36,10 +37,25 @@ class WorkerView:
     row: str = ""
     seed: int = 0
     config_hash: str = ""
-    epoch: int = 0
+    epoch: int = 0  # epochs done
     epochs: int = 0
     started: float = 0.0
     state: str = "starting"  # starting | running | idle | exited
+    resumed_from: int = 0  # the epoch this attempt started after
+    batch: int = 0  # micro-batches done in the epoch in progress ...
+    batches: int = 0  # ... of this many
+    loss: float | None = None  # the last epoch's mean training loss
+    metric: float | None = None  # the last epoch's validation R@1
+
+    def eta_s(self, *, now: float) -> float | None:
+        """Seconds left for this run, from this attempt's pace (epochs and the epoch in progress)."""
+        if self.state != "running" or not self.epochs:
+            return None
+        frac_epoch = self.batch / self.batches if self.batches else 0.0
+        done = (self.epoch - self.resumed_from) + frac_epoch
+        if done <= 0:
+            return None
+        return (now - self.started) / done * max(0.0, self.epochs - self.epoch - frac_epoch)
 
 
 @dataclass
@@ -55,6 +71,21 @@ class Snapshot:
     workers: dict[int, WorkerView] = field(default_factory=dict)
     started: float = 0.0
     last_events: list[str] = field(default_factory=list)
+    # Every start / epoch / end as one plain line, oldest first (what a log file gets: `study run`
+    # piped, a Slurm task); the CLI prints those it has not printed yet.
+    log_lines: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class RunLine:
+    """One run of the study as the launch leaves it (the end summary)."""
+
+    row: str
+    seed: int
+    config_hash: str
+    state: str  # FINISHED / FAILED / KILLED / RUNNING / not run
+    run_id: str | None
+    test_recall_at_1: float | None
 
 
 @dataclass(frozen=True)
@@ -68,6 +99,7 @@ class LaunchResult:
     runs_s: float  # the runs' own time (sum of RunOutcome.duration_s)
     parent_run_id: str | None
     workers: int
+    runs: tuple[RunLine, ...] = ()
 
     @property
     def complete(self) -> bool:
@@ -203,7 +235,8 @@ def run_study(
     storage: str | None = None,
     queue_dir: Path | None = None,
     checkpoints: Path | None = None,
-    run_fn: str | None = None,
+    run_fn: w.RunFn | None = None,
+    checkpoint_every_s: float | None = w.CHECKPOINT_EVERY_S,
     on_update: Any = None,
     poll_s: float = 0.5,
     grace_s: int | None = None,
@@ -215,6 +248,8 @@ def run_study(
     `launch="run"` re-queues runs that failed before (retry); `"work"` joins an existing queue
     and only adds what nobody queued. A parent MLflow run records the launch (study file as
     artifact, the report table as Markdown and CSV); none is made when nothing is left to run.
+    A stop (Ctrl-C, or the launcher's signals: workers.LauncherStop) is forwarded to the workers,
+    which checkpoint and hand their runs back; the parent ends KILLED and the stop is re-raised.
     """
     t0 = time.time()
     slots = w.parse_devices(devices, workers=workers)
@@ -233,18 +268,20 @@ def run_study(
     # The workers start first and import torch while this process creates the parent run and fills
     # the queue; they wait at the gate for the parent run's id (or a stop when set-up fails).
     threads = w.cpu_threads(len(slots))
-    specs = [q.StudyWorkerSpec(index=i, device=d, threads=threads, study=study.name, storage_url=storage,
+    visible = w.visible_gpus()
+    specs = [q.StudyWorkerSpec(index=i, device=d, gpu=w.physical_gpu(d, visible=visible), threads=threads,
+                               study=study.name, storage_url=storage,
                                queue_dir=str(queue_dir) if queue_dir else None, experiment=study.name,
                                parent_run_id=None, checkpoints=str(checkpoints or w.CHECKPOINTS),
-                               run_fn=run_fn or w.DEFAULT_RUN_FN, tracking_uri=tracking.tracking_uri(),
-                               grace_s=grace_s)
+                               run_fn=run_fn or w.default_run_fn, tracking_uri=tracking.tracking_uri(),
+                               grace_s=grace_s, checkpoint_every_s=checkpoint_every_s)
              for i, d in enumerate(slots)]
     events, gate = w.event_queue(), w.gate()
     procs = q.start_workers(specs, events=events, gate=gate)
-    parent_id = None
+    parent_id, parent = None, None
     try:
         parent = tracking.start_run(
-            experiment=study.name, run_name=f"{launch} {time.strftime('%Y-%m-%d %H:%M:%S')}",
+            experiment=study.name, run_name=launch_run_name(study, launch=launch),
             tags={T.KIND: T.LAUNCH_KIND, T.STUDY: study.name, T.HOST: platform.node(), T.STORAGE: qs.kind,
                   T.WORKERS: str(len(slots)), T.LAUNCH_PID: str(os.getpid()), T.HEARTBEAT: f"{t0:.0f}",
                   **({T.SET: q.overrides_text(study.overrides)} if study.overrides else {})},
@@ -255,13 +292,18 @@ def run_study(
                            **({"study.set": q.overrides_text(study.overrides)} if study.overrides else {})})
         queue.sync(todo, finished=done_before, retry_failed=launch == "run")
         parent_id = parent.run_id
-    finally:
-        w.open_gate(gate, parent_id, workers=len(procs))  # None: the workers stop
-        if parent_id is None:  # set-up failed: the workers exit at the gate; no zombies left behind
-            for p in procs:
-                p.join(timeout=w.JOIN_S)
+    except BaseException as err:
+        w.open_gate(gate, None, workers=len(procs))  # the workers stop at the gate
+        w.stop(procs)  # ... or are stopped (a signal during set-up): no worker outlives this launch
+        if parent is not None:
+            with contextlib.suppress(Exception):
+                parent.terminate(status="KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED",
+                                 error=f"set-up of the launch stopped: {type(err).__name__}")
+        raise
+    w.open_gate(gate, parent_id, workers=len(procs))
     snap = Snapshot(study=study.name, total=len(runs), started=t0,
                     workers={s.index: WorkerView(device=s.device) for s in specs})
+    mine = {r.config_hash for r in runs}
     progress = {"runs_s": 0.0, "executed": 0, "last_count": 0.0, "last_beat": time.time()}
 
     def tick(alive: list[bool]) -> None:
@@ -278,7 +320,7 @@ def run_study(
                 if p.exitcode not in (0, None):
                     snap.last_events.append(f"worker {i} died (exit code {p.exitcode}); its run is re-queued")
         if time.time() - progress["last_count"] > 1.0 or not any(alive):
-            snap.__dict__.update(queue.counts(finished_hashes=done_before))
+            snap.__dict__.update(queue.counts(finished_hashes=done_before, only=mine))
             progress["last_count"] = time.time()
         if time.time() - progress["last_beat"] > w.HEARTBEAT_S:  # this launch is alive (for other hosts)
             with contextlib.suppress(Exception):
@@ -289,8 +331,11 @@ def run_study(
 
     try:
         w.supervise(procs, tick=tick, poll_s=poll_s)
-    except KeyboardInterrupt:
-        parent.terminate(status="KILLED", error="interrupted")
+    except KeyboardInterrupt as stop:
+        with contextlib.suppress(Exception):
+            tick([p.is_alive() for p in procs])  # the workers' last words (their runs' end lines)
+        why = (f"stopped by {signal_name(stop.signum)}" if isinstance(stop, w.LauncherStop) else "interrupted")
+        parent.terminate(status="KILLED", error=why)
         raise
     finally:
         events.close()
@@ -302,7 +347,7 @@ def run_study(
                    for r in runs if r.config_hash not in done_after)
     result = LaunchResult(study=study.name, total=len(runs), finished=sum(r.config_hash in done_after for r in runs),
                           executed=executed, failed=failed, wall_s=time.time() - t0, runs_s=runs_s,
-                          parent_run_id=parent.run_id, workers=len(slots))
+                          parent_run_id=parent.run_id, workers=len(slots), runs=run_lines(study))
     metrics = {T.STUDY_WALL: result.wall_s, T.STUDY_RUNS_TIME: runs_s, T.STUDY_EXECUTED: float(executed),
                T.STUDY_FINISHED: float(result.finished), T.STUDY_TOTAL: float(result.total)}
     if result.overhead_per_run_s is not None:
@@ -313,6 +358,36 @@ def run_study(
     parent.terminate(status="FINISHED" if result.complete else "FAILED",
                      error=None if result.complete else f"{len(failed)} of {len(runs)} runs not finished")
     return result
+
+
+def launch_run_name(study: Study, *, launch: str) -> str:
+    """A launch parent's name: study, --set variant and time (`demo run 2026-12-18 21:50`)."""
+    variant = " ".join(f"{k}={v}" for k, v in study.overrides.items()) if study.overrides else ""
+    return " ".join(x for x in (study.name, f"[{variant}]" if variant else "", launch,
+                                time.strftime("%Y-%m-%d %H:%M:%S")) if x)
+
+
+def run_lines(study: Study) -> tuple[RunLine, ...]:
+    """Every planned run's state, test R@1 and MLflow run id (a FINISHED run on current data wins,
+    else the latest attempt)."""
+    data = CurrentDigests.for_runs(study.unique_runs())
+    by_hash: dict[str, Any] = {}
+    for r in tracking.find_runs(experiment=study.name):
+        h = r.tags.get(T.CONFIG_HASH)
+        if not h or r.tags.get(T.KIND, T.TRAIN_KIND) != T.TRAIN_KIND:
+            continue
+        best = by_hash.get(h)
+        current = r.status == "FINISHED" and data.current_run(r)
+        if best is None or current or not (best.status == "FINISHED" and data.current_run(best)):
+            by_hash[h] = r
+    out = []
+    for p in study.unique_runs():
+        r = by_hash.get(p.config_hash)
+        state = ("FINISHED" if r.status == "FINISHED" and data.current_run(r) else r.status) if r else "not run"
+        r1 = r.metrics.get("test/recall@1") if r and state == "FINISHED" else None
+        out.append(RunLine(row=p.row, seed=p.seed, config_hash=p.config_hash, state=state,
+                           run_id=r.run_id if r else None, test_recall_at_1=r1))
+    return tuple(out)
 
 
 def _reason(trial: Any) -> str:
@@ -328,15 +403,35 @@ def _reason(trial: Any) -> str:
 
 def _apply_event(snap: Snapshot, ev: Any, *, runs_s: float, executed: int) -> tuple[float, int]:
     w = snap.workers.setdefault(ev.worker, WorkerView(device="?"))
+    name = f"{ev.row} seed {ev.seed} ({ev.config_hash})"
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(ev.time))
     if ev.kind == "start":
-        w.row, w.seed, w.config_hash, w.epoch, w.epochs = ev.row, ev.seed, ev.config_hash, 0, ev.epochs
-        w.started, w.state = ev.time, "running"
+        w.row, w.seed, w.config_hash, w.epochs = ev.row, ev.seed, ev.config_hash, ev.epochs
+        w.epoch = w.resumed_from = getattr(ev, "resumed_from", 0)
+        w.started, w.state, w.batch, w.batches, w.loss, w.metric = ev.time, "running", 0, 0, None, None
+        resumed = f", resuming after epoch {w.resumed_from}" if w.resumed_from else ""
+        snap.log_lines.append(f"{stamp} w{ev.worker} start {name}: {ev.epochs} epochs{resumed}")
+    elif ev.kind == "step":
+        w.batch, w.batches = ev.batch, ev.batches
     elif ev.kind == "epoch":
-        w.epoch = ev.epoch
+        w.epoch, w.batch = ev.epoch, 0
+        w.loss, w.metric = getattr(ev, "loss", None), getattr(ev, "metric", None)
+        if ev.epoch > 0:  # epoch 0 is the untrained model's validation
+            eta = w.eta_s(now=ev.time)
+            parts = [f"epoch {ev.epoch}/{w.epochs}"]
+            if w.loss is not None:
+                parts.append(f"loss {w.loss:.4f}")
+            if w.metric is not None:
+                parts.append(f"val R@1 {w.metric:.3f}")
+            parts.append(f"elapsed {hms(ev.time - w.started)}")
+            parts.append(f"ETA {hms(eta) if eta is not None else '?'}")
+            snap.log_lines.append(f"{stamp} w{ev.worker} {name} " + " ".join(parts))
     elif ev.kind == "end":
         w.state = "idle"
-        snap.last_events.append(f"{ev.row} seed {ev.seed} ({ev.config_hash}): {ev.status}"
-                                + (f" - {ev.error.splitlines()[0]}" if ev.error else ""))
+        detail = f" - {ev.error.splitlines()[0]}" if ev.error else ""
+        snap.last_events.append(f"{name}: {ev.status}{detail}")
+        took = f" in {hms(ev.duration_s)}" if ev.duration_s else ""
+        snap.log_lines.append(f"{stamp} w{ev.worker} end {name}: {ev.status}{took}{detail}")
         if ev.status in ("FINISHED", "FAILED"):
             runs_s += ev.duration_s
             executed += 1
@@ -344,6 +439,11 @@ def _apply_event(snap: Snapshot, ev: Any, *, runs_s: float, executed: int) -> tu
         w.state = "exited"
     del snap.last_events[:-5]
     return runs_s, executed
+
+
+def hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
 
 def _log_report(study: Study, parent: Any) -> None:

@@ -22,6 +22,10 @@ Guarantees, and how:
 - A dead worker releases its run: every running trial carries a lease (orchestrator.workers:
   host, pid, heartbeat, shared with the tuner). Stale trials are failed and re-enqueued; the next
   worker resumes the run from `run_dir/last.pt` inside the same MLflow run.
+- A stopped worker hands its run back: on a stop signal (preemption, a time limit, Ctrl-C) the
+  run checkpoints after its current step, its trial ends with outcome `preempted` and a copy goes
+  back in the queue at once, so that any worker, on any host, resumes it (from the artifact store
+  when that host has no run folder of it: orchestrator.checkpoint_sync).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN, RunConfig, config_hash
 from orchestrator.data.lineage import CurrentDigests
 from orchestrator.errors import UserError
+from orchestrator.stop import Preempted
 from orchestrator.storage import CORE_ATTRS, QUEUE_STUDY_PREFIX, QueueStorage, open_storage
 from orchestrator.study import PlannedRun
 from orchestrator.util import atomic_write
@@ -57,8 +62,8 @@ log = logging.getLogger(__name__)
 A_HASH, A_ROW, A_SEED, A_CONFIG, A_ATTEMPT = CORE_ATTRS + ("attempt",)
 A_RUN_ID, A_ERROR, A_DURATION = "run_id", "error", "duration_s"
 # outcomes (user attr `outcome` of a finished queue trial); RELEASED is the workers'
-FINISHED, FAILED, KILLED, DUPLICATE, ALREADY_DONE, INTERRUPTED = (
-    "FINISHED", "FAILED", "KILLED", "duplicate", "already-finished", "interrupted")
+FINISHED, FAILED, KILLED, DUPLICATE, ALREADY_DONE, INTERRUPTED, PREEMPTED = (
+    "FINISHED", "FAILED", "KILLED", "duplicate", "already-finished", "interrupted", "preempted")
 DONE_VALUE = 0.0  # the value of every COMPLETE queue trial: a marker, never a metric
 __all__ = ["A_BEAT", "A_HOST", "A_PID", "A_WORKER", "Job", "Queue", "RELEASED", "StudyWorkerSpec", "WorkerEvent",
            "queue_name", "start_workers", "worker_main"]
@@ -126,11 +131,15 @@ class Queue:
     def is_stale(self, t: FrozenTrial, *, now: float | None = None) -> bool:
         return w.is_stale(t, host=self.host, grace_s=self.qs.grace_s, now=now)
 
-    def counts(self, *, finished_hashes: Iterable[str] = ()) -> dict[str, int]:
-        """done / running / pending / failed, one per config hash (the latest trial of a hash decides)."""
+    def counts(self, *, finished_hashes: Iterable[str] = (), only: Iterable[str] | None = None) -> dict[str, int]:
+        """done / running / pending / failed, one per config hash (the latest trial of a hash decides);
+        `only`: just these hashes (a launch's own runs: the queue also holds other --set variants')."""
         latest: dict[str, FrozenTrial] = {}
+        keep = set(only) if only is not None else None
         for t in self.trials():
             h = t.user_attrs.get(A_HASH)
+            if keep is not None and h not in keep:
+                continue
             if h and t.user_attrs.get(A_OUTCOME) not in (DUPLICATE,):
                 latest[h] = t
         out = {"done": 0, "running": 0, "pending": 0, "failed": 0}
@@ -140,7 +149,7 @@ class Queue:
                 out["done"] += 1
             elif t.state == TrialState.RUNNING:
                 out["running"] += 1
-            elif t.state == TrialState.WAITING or t.user_attrs.get(A_OUTCOME) in (RELEASED, INTERRUPTED):
+            elif t.state == TrialState.WAITING or t.user_attrs.get(A_OUTCOME) in (RELEASED, INTERRUPTED, PREEMPTED):
                 out["pending"] += 1
             else:
                 out["failed"] += 1
@@ -180,10 +189,14 @@ class Queue:
             attrs = t.user_attrs
             log.warning("worker %s of run %s (%s seed %s) is gone: run re-queued",
                         attrs.get(A_WORKER, "?"), attrs.get(A_HASH), attrs.get(A_ROW), attrs.get(A_SEED))
-            keep = {k: attrs[k] for k in CORE_ATTRS if k in attrs}
-            self.optuna.enqueue_trial(params={}, user_attrs={**keep, A_ATTEMPT: int(attrs.get(A_ATTEMPT, 1)) + 1})
+            self.requeue(attrs)
             released.append(t.number)
         return released
+
+    def requeue(self, attrs: Mapping[str, Any]) -> None:
+        """A fresh WAITING copy of a trial whose run is not done (its next attempt)."""
+        keep = {k: attrs[k] for k in CORE_ATTRS if k in attrs}
+        self.optuna.enqueue_trial(params={}, user_attrs={**keep, A_ATTEMPT: int(attrs.get(A_ATTEMPT, 1)) + 1})
 
     # ------------------------------------------------------------------ working
     def pop(self, *, worker: str) -> Job | None:
@@ -255,7 +268,7 @@ class StudyWorkerSpec(w.WorkerSpec):
 @dataclass
 class WorkerEvent:
     worker: int
-    kind: str  # "start" | "epoch" | "end" | "exit"
+    kind: str  # "start" | "step" | "epoch" | "end" | "exit"
     row: str = ""
     seed: int = 0
     config_hash: str = ""
@@ -265,6 +278,11 @@ class WorkerEvent:
     duration_s: float = 0.0
     error: str = ""
     time: float = field(default_factory=time.time)
+    loss: float | None = None  # "epoch": the epoch's mean training loss
+    metric: float | None = None  # "epoch": validation R@1
+    batch: int = 0  # "step": micro-batches done in the epoch ...
+    batches: int = 0  # ... of this many
+    resumed_from: int = 0  # "start": the epoch the run resumes after (0: from the beginning)
 
 
 def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> int:
@@ -289,7 +307,7 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
     emit = _emitter(events, spec.index)
     failed = 0
     try:
-        while True:
+        while not w.stop_requested():
             queue.release_stale()
             job = queue.pop(worker=name)
             if job is None:
@@ -307,6 +325,8 @@ def worker_main(spec: StudyWorkerSpec, events: Any = None, gate: Any = None) -> 
                 continue
             if not _run_job(job, spec=spec, queue=queue, run_fn=run_fn, emit=emit):
                 failed += 1
+    except Preempted:
+        log.info("worker %d stopped: its run is checkpointed and back in the queue", spec.index)
     except KeyboardInterrupt:
         log.warning("worker %d interrupted", spec.index)
     finally:
@@ -338,15 +358,23 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
              emit: Callable[[WorkerEvent], None]) -> bool:
     """Execute one run under a heartbeat; record its outcome on the trial. True when it finished."""
     epochs = job.config.train.epochs
+    run_dir = Path(spec.checkpoints) / spec.study / job.config_hash
     emit(WorkerEvent(worker=spec.index, kind="start", row=job.row, seed=job.seed, config_hash=job.config_hash,
-                     epochs=epochs))
+                     epochs=epochs, resumed_from=_local_epoch(run_dir)))
+    ids = {"worker": spec.index, "row": job.row, "seed": job.seed, "config_hash": job.config_hash, "epochs": epochs}
+    last_step = {"t": 0.0}
 
     def on_epoch(epoch: int, metrics: Mapping[str, float]) -> None:
-        emit(WorkerEvent(worker=spec.index, kind="epoch", row=job.row, seed=job.seed,
-                         config_hash=job.config_hash, epoch=epoch, epochs=epochs))
+        emit(WorkerEvent(kind="epoch", epoch=epoch, loss=metrics.get("train/epoch_loss"),
+                         metric=metrics.get("val/recall@1"), **ids))
+
+    def on_step(epoch: int, batch: int, batches: int) -> None:
+        now = time.monotonic()
+        if now - last_step["t"] >= 1.0 or batch == batches:  # progress within an epoch, about once a second
+            last_step["t"] = now
+            emit(WorkerEvent(kind="step", epoch=epoch, batch=batch, batches=batches, **ids))
 
     t0 = time.monotonic()
-    run_dir = Path(spec.checkpoints) / spec.study / job.config_hash
     clock = ActiveClock(run_dir / ACTIVE_FILE)
     try:
         with w.heartbeat(queue.storage, job.trial_id, every=spec.heartbeat_s, native=queue.native,
@@ -359,8 +387,19 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
                 tags={T.ROW: job.row, T.SEED: str(job.seed), T.CONFIG_HASH: job.config_hash, T.STUDY: spec.study},
                 parent_run_id=spec.parent_run_id,
                 epoch_callback=on_epoch,
+                step_callback=on_step,
+                checkpoint_every_s=spec.checkpoint_every_s,
                 quiet=True,
             )
+    except Preempted as stopped:
+        # Checkpointed after a step: hand the run back now, so that any worker (any host) resumes it.
+        clock.save()
+        trial = queue.storage.get_trial(job.trial_id)
+        if queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=PREEMPTED,
+                              error=stopped.reason, duration_s=time.monotonic() - t0):
+            queue.requeue(trial.user_attrs)
+        emit(WorkerEvent(kind="end", status=PREEMPTED, error=stopped.reason, **ids))
+        raise
     except KeyboardInterrupt:
         clock.save()
         queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=INTERRUPTED,
@@ -391,6 +430,19 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
     emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
                      status=outcome.status, duration_s=outcome.duration_s, error=outcome.error or ""))
     return ok
+
+
+def _local_epoch(run_dir: Path) -> int:
+    """The epoch a run folder's checkpoint reached (0 without one); for the start line only."""
+    if not (run_dir / "last.pt").is_file():
+        return 0
+    try:
+        from orchestrator.train.checkpoint import load_resumable
+
+        ckpt = load_resumable(run_dir)
+        return int(ckpt["epoch"]) if ckpt else 0
+    except Exception:
+        return 0
 
 
 ACTIVE_FILE = "active_s"  # in the run's folder: working seconds of its earlier attempts

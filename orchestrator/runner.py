@@ -42,6 +42,7 @@ from orchestrator.data.datasets import build_datasets
 from orchestrator.data.lineage import describe as describe_dataset
 from orchestrator.errors import StopRun, UserError
 from orchestrator.evaluate import EvalResult
+from orchestrator.stop import Preempted
 from orchestrator.train import (
     EVAL_PRECISION,
     TrainingDiverged,
@@ -58,7 +59,6 @@ from orchestrator.train import (
     train,
 )
 from orchestrator.train.loop import StepCallback
-from orchestrator.train.stop import Preempted
 from orchestrator.uri import portable_path, project_root, resolve_portable
 
 log = logging.getLogger(__name__)

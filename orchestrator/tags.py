@@ -57,6 +57,12 @@ VERSION_PREFIX = "version."  # version.<package>
 # ---------------------------------------------------------------- how it ended
 ERROR = "i2ploc.error"  # one line: why the run failed or was killed
 STOP_REASON = "i2ploc.stop_reason"  # StopRun's reason (e.g. pruned)
+PREEMPTED = "i2ploc.preempted"  # how many times a stop signal (scheduler, Ctrl-C) checkpointed and stopped the run
+PREEMPT_REASON = "i2ploc.preempt_reason"  # the latest such stop: signal, host, where in training
+# The resumable checkpoint in the artifact store (checkpoints/last.pt): "sha256=<hex> size=<bytes> epoch=<e>"
+LAST_CHECKPOINT = "i2ploc.last_checkpoint"
+BEST_CHECKPOINT = "i2ploc.best_checkpoint"  # the same for checkpoints/best.pt, the selected model so far
+CUDA_VISIBLE = "i2ploc.cuda_visible_devices"  # the GPU mask the run's process was given ("-" = unset)
 DIAGNOSTICS_ERROR = "i2ploc.diagnostics_error"  # why some diagnostic plots are missing
 
 # ---------------------------------------------------------------- tuning

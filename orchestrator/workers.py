@@ -12,15 +12,19 @@ both kinds have in common lives here, once, with one set of constants:
   trials are failed with outcome `released`; the caller puts a copy of each back in its own way.
 - Processes. Workers start with the spawn method (fork would copy open storage connections and
   torch's thread pool) and bind their device, thread counts (OMP / MKL / torch) and tracking
-  URI before anything imports torch; Ctrl-C and the launcher's SIGTERM become one
-  KeyboardInterrupt, so the run in progress is marked as interrupted, not left RUNNING.
-- Supervision. The launcher polls its workers, and on Ctrl-C terminates and joins them.
+  URI before anything imports torch. A worker's device is an index into the GPUs visible to the
+  launcher (its CUDA_VISIBLE_DEVICES, else the GPUs of its Slurm allocation, else every GPU), and
+  the worker gets the physical GPU behind that index as its own CUDA_VISIBLE_DEVICES.
+- Stops. SIGTERM, SIGINT, SIGHUP and SIGUSR1 ask a worker to stop (orchestrator.train.stop): the
+  run in progress checkpoints after its current optimiser step, its trial is put back in the queue
+  and the worker exits. A second Ctrl-C interrupts at once.
+- Supervision. The launcher polls its workers; on a stop it forwards SIGTERM, waits up to JOIN_S
+  for them to checkpoint and exit, then kills what is left (no orphans).
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import logging
 import multiprocessing as mp
 import multiprocessing.queues
@@ -46,9 +50,19 @@ log = logging.getLogger(__name__)
 HEARTBEAT_S = 10
 GRACE_S = 60
 POLL_S = 0.25  # how often an idle worker looks for work again (one journal read; the tail of a launch waits on it)
-JOIN_S = 30  # how long a launcher waits for an interrupted worker to mark its run and exit
-DEFAULT_RUN_FN = "orchestrator.runner:execute_run"
+JOIN_S = 25  # how long a launcher waits for a stopped worker to checkpoint and exit (Slurm's KillWait is 30 s)
 CHECKPOINTS = Path("mlruns") / "checkpoints"
+CHECKPOINT_EVERY_S = 1800.0  # how often a study worker uploads its run's resumable checkpoint
+
+# The run function of every worker: runner.execute_run, or a test's stand-in with its signature.
+RunFn = Callable[..., Any]
+
+
+def default_run_fn(*args: Any, **kwargs: Any) -> Any:
+    """runner.execute_run, imported when first called (in the worker, after its environment is set)."""
+    from orchestrator.runner import execute_run
+
+    return execute_run(*args, **kwargs)
 
 # Lease user attrs (the same on queue and tuning trials) and the outcome of a released trial.
 A_HOST, A_PID, A_WORKER, A_BEAT, A_OUTCOME = "host", "pid", "worker", "heartbeat", "outcome"
@@ -60,13 +74,15 @@ class WorkerSpec:
     """What every worker process needs (picklable: workers start with the spawn method)."""
 
     index: int
-    device: str  # "cpu" or a CUDA device index
+    device: str  # "cpu" or an index into the launcher's visible GPUs
     threads: int  # intra-op threads (torch, OMP, MKL)
     storage_url: str | None
     queue_dir: str | None
     parent_run_id: str | None
     checkpoints: str
-    run_fn: str = DEFAULT_RUN_FN  # "module:function" with runner.execute_run's signature
+    run_fn: RunFn = default_run_fn  # runner.execute_run's signature; a module-level function (pickled by name)
+    gpu: str | None = None  # the physical GPU behind `device` (CUDA_VISIBLE_DEVICES of the worker)
+    checkpoint_every_s: float | None = CHECKPOINT_EVERY_S
     tracking_uri: str | None = None
     poll_s: float = POLL_S
     heartbeat_s: float = HEARTBEAT_S
@@ -196,76 +212,92 @@ def set_attrs(storage: Any, trial_id: int, attrs: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------- the worker process
-def prepare_process(spec: WorkerSpec) -> Callable[..., Any]:
+def prepare_process(spec: WorkerSpec) -> RunFn:
     """First thing in a worker process: device, threads, tracking store, signals, logging; returns
-    the run function (imported after the environment is set, so torch reads the thread counts)."""
-    os.environ["CUDA_VISIBLE_DEVICES"] = "" if spec.device == "cpu" else spec.device
+    the run function (torch is imported by it later, after the environment is set)."""
+    os.environ["CUDA_VISIBLE_DEVICES"] = "" if spec.device == "cpu" else (spec.gpu or spec.device)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(spec.threads)
     if spec.tracking_uri:
         os.environ["MLFLOW_TRACKING_URI"] = spec.tracking_uri
-    # Ctrl-C reaches every process of the terminal's group; SIGTERM (from the launcher) acts the same.
-    signal.signal(signal.SIGTERM, raise_interrupt)
-    signal.signal(signal.SIGINT, raise_interrupt)
+    # Ctrl-C reaches every process of the terminal's group, the launcher forwards its SIGTERM /
+    # SIGHUP / SIGUSR1: each asks the run to checkpoint and stop after its current step.
+    from orchestrator import stop
+
+    stop.install()
     from orchestrator.log import setup_logging
 
     setup_logging(quiet=True)  # a worker's warnings (released runs, failures) reach the terminal
-    run_fn = load_run_fn(spec.run_fn)
     if "torch" in sys.modules:  # the run function uses torch: it read OMP_NUM_THREADS, make sure anyway
         sys.modules["torch"].set_num_threads(spec.threads)
-    return run_fn
+    return spec.run_fn
 
 
-def load_run_fn(spec: str) -> Callable[..., Any]:
-    module, _, name = spec.partition(":")
-    if not module or not name:
-        raise ValueError(f"run function must be 'module:function', got {spec=}")
-    return getattr(importlib.import_module(module), name)
+def stop_requested() -> bool:
+    from orchestrator import stop
 
-
-def raise_interrupt(signum: int, frame: Any) -> None:
-    # Once: Ctrl-C (SIGINT) and the launcher's SIGTERM both arrive, and a second interrupt must
-    # not cut short the first one's clean-up (marking the run KILLED and the trial interrupted).
-    # A Python no-op rather than SIG_IGN: a signal already pending when the handler changes would
-    # otherwise surface as "OSError: Signal 15 ignored due to race condition".
-    signal.signal(signal.SIGTERM, _ignore)
-    signal.signal(signal.SIGINT, _ignore)
-    raise KeyboardInterrupt
-
-
-def _ignore(signum: int, frame: Any) -> None:
-    return None
+    return stop.requested() is not None
 
 
 # ---------------------------------------------------------------------------- the launcher side
 def parse_devices(devices: str | None, *, workers: int | None) -> list[str]:
-    """`cpu` / `0,1,...` / None (every GPU if any, else cpu) -> one device per worker."""
+    """`cpu` / `0,1,...` / None (every visible GPU if any, else cpu) -> one device per worker.
+
+    GPU indices are indices into the visible GPUs (`visible_gpus`); one that is not visible is an
+    error naming what is (never a silent fall-back to the CPU)."""
     from orchestrator.errors import UserError
 
+    visible = visible_gpus()
     if devices is None or devices.strip() == "":
-        ngpu = _cuda_count()
-        base = [str(i) for i in range(ngpu)] if ngpu else ["cpu"]
+        base = [str(i) for i in range(len(visible))] if visible else ["cpu"]
     elif devices.strip().lower() == "cpu":
         base = ["cpu"]
     else:
         base = [d.strip() for d in devices.split(",") if d.strip()]
         if not base or not all(d.isdigit() for d in base):
             raise UserError(f"--devices {devices!r}: expected 'cpu' or GPU indices like 0,1")
+        missing = [d for d in base if int(d) >= len(visible)]
+        if missing:
+            raise UserError(f"--devices {devices}: GPU {', '.join(missing)} is not visible here; "
+                            f"{describe_visible(visible)}")
     n = workers if workers is not None else (len(base) if base != ["cpu"] else 1)
     if n < 1:
         raise UserError(f"--workers {workers}: need at least 1")
     return [base[i % len(base)] for i in range(n)]
 
 
-def _cuda_count() -> int:
-    # Counting GPUs without importing torch in the launcher (so workers still choose their own device).
-    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
-    if visible is not None:
-        return len([d for d in visible.split(",") if d.strip()])
+def visible_gpus() -> list[str]:
+    """The physical GPUs this process may use, in index order, without importing torch: its
+    CUDA_VISIBLE_DEVICES (ids or UUIDs) when set, else the GPUs of its Slurm allocation, else every
+    GPU the driver lists."""
+    mask = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if mask is not None:
+        return [d.strip() for d in mask.split(",") if d.strip()]
+    from orchestrator.slurm import allocated_gpus
+
+    allocated = allocated_gpus()
+    if allocated is not None:
+        return allocated
     try:
-        return len(list(Path("/proc/driver/nvidia/gpus").iterdir()))
+        return [str(i) for i in range(len(list(Path("/proc/driver/nvidia/gpus").iterdir())))]
     except OSError:
-        return 0
+        return []
+
+
+def describe_visible(visible: Sequence[str]) -> str:
+    if not visible:
+        return "no GPU is visible (use --devices cpu)"
+    mask = os.environ.get("CUDA_VISIBLE_DEVICES")
+    where = f" (CUDA_VISIBLE_DEVICES={mask})" if mask is not None else ""
+    return f"visible: {len(visible)} GPU(s){where}, indices 0-{len(visible) - 1}"
+
+
+def physical_gpu(device: str, *, visible: Sequence[str] | None = None) -> str | None:
+    """The physical GPU (as CUDA_VISIBLE_DEVICES names it) behind a device index; None for the CPU."""
+    if device == "cpu":
+        return None
+    visible = visible_gpus() if visible is None else visible
+    return visible[int(device)]
 
 
 def cpu_threads(workers: int) -> int:
@@ -334,7 +366,7 @@ def wait_gate(gate: Any) -> str | None:
             value = gate.get(timeout=1.0)
             return value or None
         except stdlib_queue.Empty:
-            if os.getppid() != parent:  # re-parented: the launcher died
+            if os.getppid() != parent or stop_requested():  # the launcher died, or we are told to stop
                 return None
 
 
@@ -363,8 +395,43 @@ def supervise(procs: Sequence[mp.process.BaseProcess], *, tick: Callable[[list[b
 
 
 def stop(procs: Sequence[mp.process.BaseProcess], *, join_s: float = JOIN_S) -> None:
+    """SIGTERM to the live workers (each checkpoints after its current step and exits), then wait
+    `join_s` in all, then SIGKILL whatever is left, so that no worker outlives its launcher."""
     for p in procs:
         if p.is_alive():
-            p.terminate()  # SIGTERM -> KeyboardInterrupt in the worker
+            with contextlib.suppress(OSError):
+                p.terminate()
+    deadline = time.monotonic() + join_s
     for p in procs:
-        p.join(timeout=join_s)
+        p.join(timeout=max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.is_alive():
+            log.warning("worker %s did not stop within %.0f s: killed (its run resumes from its last checkpoint)",
+                        p.name, join_s)
+            with contextlib.suppress(OSError):
+                p.kill()
+            p.join(timeout=5)
+
+
+class LauncherStop(KeyboardInterrupt):
+    """A stop signal to the launcher itself (SIGTERM, SIGHUP, SIGUSR1): handled like Ctrl-C, but it
+    remembers which signal came, for the exit code (128 + signal) and the message."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def install_launcher_signals() -> None:
+    """In the launching process: SIGTERM / SIGHUP / SIGUSR1 raise LauncherStop (once)."""
+    def handler(signum: int, frame: Any) -> None:
+        for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1):
+            signal.signal(s, _noop)
+        raise LauncherStop(signum)
+
+    for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1):
+        signal.signal(s, handler)
+
+
+def _noop(signum: int, frame: Any) -> None:
+    return None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -19,13 +18,18 @@ from orchestrator.cli.common import (
     QuietOpt,
     SetOpt,
     group,
+    load_checked,
     on_interrupt,
     print_error,
     quiet_logging,
+    run_command,
     same_command,
 )
 from orchestrator.errors import UserError
 from orchestrator.log import console, stdout_console
+
+# Shared with report, tune and demo: below the commands (a command module imports no other one).
+from orchestrator.preflight import preflight_study, preflight_tune  # noqa: F401 (preflight_tune: re-exported)
 
 if TYPE_CHECKING:
     from orchestrator import launch as ln
@@ -36,6 +40,13 @@ app = group(help="Ablation studies: list, show, plan, run and join (work) from s
 NameArg = Annotated[str, typer.Argument(metavar="NAME", help="Study name (studies/NAME.yaml) or path to a study file.")]
 WorkersOpt = Annotated[int | None, typer.Option("--workers", "-w", min=1,
                                                 help="Worker processes (default: one per device).")]
+RunsDirOpt = Annotated[Path | None, typer.Option(
+    "--runs-dir", metavar="DIR", help="Where run folders (last.pt, best.pt) live (default: mlruns/checkpoints). "
+                                      "Point it at a shared filesystem, or at node-local disk: without a shared "
+                                      "folder a moved run resumes from the checkpoint in the MLflow artifact store.")]
+CheckpointEveryOpt = Annotated[float, typer.Option(
+    "--checkpoint-every", metavar="MINUTES", min=0.0,
+    help="Upload each run's resumable checkpoint to the MLflow artifact store this often (0: only when stopped).")]
 StorageOpt = Annotated[str | None, typer.Option(
     "--storage", help="Queue storage: postgresql://user@host/db to share across machines (default: a journal "
                       "file under mlruns/queue/).")]
@@ -58,18 +69,6 @@ def list_cmd() -> None:
         table.add_row(s.name, str(len(s.rows)), str(len(s.spec.seeds)), str(len(s.unique_runs())),
                       escape(s.spec.description))
     stdout_console.print(table)
-
-
-def load_checked(name: str | Path, *, set_: list[str] | None = None) -> st.Study:
-    """The study, its file checked first: UTF-8 YAML with no key given twice (names the line); a
-    command's `--set key=value` on top of every row (checked in full here, before anything runs)."""
-    from orchestrator import preflight
-    from orchestrator import study as st
-    from orchestrator.config import parse_set_options
-
-    overrides = parse_set_options(set_ or [])  # a malformed --set fails before the file is even read
-    preflight.check_study_file(st.study_path(str(name)))
-    return st.with_overrides(st.load_study(name), overrides)
 
 
 @app.command("show")
@@ -129,24 +128,31 @@ def plan_table(s: st.Study, entries: list[st.PlanEntry]) -> Table:
 
 @app.command("run")
 def run(name: NameArg, workers: WorkersOpt = None, devices: DevicesOpt = None, storage: StorageOpt = None,
-        set_: SetOpt = None, quiet: QuietOpt = False) -> None:
+        set_: SetOpt = None, quiet: QuietOpt = False, runs_dir: RunsDirOpt = None,
+        checkpoint_every: CheckpointEveryOpt = 30.0) -> None:
     """Run what is missing (resumes interrupted runs, retries failed ones); exit 1 unless every run finished.
 
     --set applies on top of every row: other configs (other config hashes), recorded on the launch's parent run.
+    SIGTERM / SIGHUP / Ctrl-C: every run checkpoints after its current step; run the same command to resume.
     """
-    launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="run", set_=set_)
+    launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="run", set_=set_,
+           runs_dir=runs_dir, checkpoint_every=checkpoint_every)
 
 
 @app.command("work")
 def work(name: NameArg, storage: Annotated[str, typer.Option("--storage", help="The shared queue, e.g. "
                                                                                "postgresql://user@host/db.")],
-         workers: WorkersOpt = None, devices: DevicesOpt = None, set_: SetOpt = None, quiet: QuietOpt = False) -> None:
+         workers: WorkersOpt = None, devices: DevicesOpt = None, set_: SetOpt = None, quiet: QuietOpt = False,
+         runs_dir: RunsDirOpt = None, checkpoint_every: CheckpointEveryOpt = 30.0) -> None:
     """Join a study's shared queue from this machine (point MLFLOW_TRACKING_URI at the shared server).
 
     Give the same --set as the `study run` that filled the queue (another one is refused: it would
-    add the runs of another variant of the study).
+    add the runs of another variant of the study). SIGTERM, SIGHUP or SIGUSR1 (a scheduler's
+    warning before the time limit): the runs checkpoint, go back in the queue for any worker to
+    resume, and under Slurm SIGUSR1 also requeues this task.
     """
-    launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="work", set_=set_)
+    launch(name, workers=workers, devices=devices, storage=storage, quiet=quiet, launch="work", set_=set_,
+           runs_dir=runs_dir, checkpoint_every=checkpoint_every)
 
 
 @app.command("submit")
@@ -194,80 +200,106 @@ def submit(
         stdout_console.print(line, markup=False, highlight=False, soft_wrap=True)
 
 
-def run_command(name: str, *, set_: list[str] | None = None) -> str:
-    """The `i2ploc study run` command (shell-quoted) that makes or resumes the runs of NAME with these --set."""
-    return shlex.join(["i2ploc", "study", "run", name, *(a for x in set_ or [] for a in ("--set", x))])
-
-
 def launch(name: str, *, workers: int | None, devices: str | None, storage: str | None, quiet: bool,
-           launch: str, set_: list[str] | None = None) -> None:
+           launch: str, set_: list[str] | None = None, runs_dir: Path | None = None,
+           checkpoint_every: float = 30.0) -> None:
     s = load_checked(name, set_=set_)
     quiet_logging(quiet)
     preflight_study(s)
     on_interrupt(same_command())
     from orchestrator import launch as ln  # mlflow, optuna: once the study is known to be runnable
+    from orchestrator import workers as w
 
     live = None if quiet or not console.is_terminal else Live(console=console, refresh_per_second=4, transient=False)
-    seen: list[str] = []
+    printed = [0]
 
     def update(snap: ln.Snapshot) -> None:
         if live is not None:
             live.update(status_view(snap))
-        else:  # plain log lines when not on a terminal
-            for line in snap.last_events:
-                if line not in seen:
-                    seen.append(line)
-                    console.print(line, markup=False, highlight=False)
+        elif not quiet:  # a log file (Slurm, nohup, CI): one plain line per run start, epoch and end
+            for line in snap.log_lines[printed[0]:]:
+                plain_line(line)
+            printed[0] = len(snap.log_lines)
 
+    w.install_launcher_signals()  # SIGTERM / SIGHUP / SIGUSR1: stop the workers the way Ctrl-C does
     if live is not None:
         live.start()
     try:
         result = ln.run_study(s, workers=workers, devices=devices, storage=storage, on_update=update,
-                              launch=launch)  # type: ignore[arg-type]
+                              launch=launch, checkpoints=runs_dir,  # type: ignore[arg-type]
+                              checkpoint_every_s=checkpoint_every * 60 if checkpoint_every > 0 else None)
+    except KeyboardInterrupt as stop:
+        if live is not None:
+            live.stop()
+            live = None
+        stopped(s.name, stop=stop, resume=same_command() if launch == "work" else run_command(name, set_=set_))
     finally:
         if live is not None:
             live.stop()
     if result.executed == 0 and result.complete:
-        stdout_console.print(f"{s.name}: all {result.total} runs already finished; nothing to run")
+        plain_line(f"{s.name}: all {result.total} runs already finished; nothing to run", out=True)
         return
     msg = (f"{s.name}: {result.finished}/{result.total} runs finished; {result.executed} executed in "
            f"{_hms(result.wall_s)} with {result.workers} worker(s)")
     if result.overhead_per_run_s is not None:
         msg += f"; orchestration overhead {result.overhead_per_run_s:.1f} s/run"
-    stdout_console.print(msg)
+    plain_line(msg, out=True)
+    summary_table(result)
     for row, seed, h, reason in result.failed:
-        stdout_console.print(f"[red]not finished[/]: {escape(row)} seed {seed} ({h}): "
-                             f"{escape((reason.strip().splitlines() or ['?'])[0][:200])}")
+        plain_line(f"not finished: {row} seed {seed} ({h}): {(reason.strip().splitlines() or ['?'])[0][:200]}",
+                   out=True)
+    if result.complete:
+        plain_line(f"next: i2ploc report {name}    i2ploc ui", out=True)
     if not result.complete:
         print_error(f"study {s.name}: {len(result.failed) or result.total - result.finished} run(s) not finished; "
                     f"`{run_command(name, set_=set_)}` retries / resumes them")
         raise typer.Exit(code=1)
 
 
-def preflight_study(s: st.Study) -> None:
-    """Before any worker starts: every run's data, batch and pretrained weights; the output folders."""
-    from orchestrator import preflight
-    from orchestrator.launch import finished_hashes
-    from orchestrator.uri import sqlite_path, tracking_uri
-
-    store = sqlite_path(tracking_uri())
-    done = finished_hashes(s)  # a store that does not exist yet is not created by reading it
-    todo = [r.config for r in s.unique_runs() if r.config_hash not in done]
-    outputs = [Path("mlruns"), *([store.parent] if store else [])]
-    preflight.check_runs(todo, outputs=outputs)
+def plain_line(text: str, *, out: bool = False) -> None:
+    """One line as it is: no markup, no highlighting, no hard wrap at the console width (grep-able logs)."""
+    (stdout_console if out else console).print(text, markup=False, highlight=False, soft_wrap=True)
 
 
-def preflight_tune(s: st.Study, *, row: str | None) -> None:
-    """Before a tuning worker starts: the tuned rows' data, batch and pretrained weights; the outputs."""
-    from orchestrator import preflight
-    from orchestrator.uri import sqlite_path, tracking_uri
+def summary_table(result: ln.LaunchResult) -> None:
+    """Every run of the study at the end of a launch: state, test R@1, MLflow run id."""
+    if not result.runs:
+        return
+    if stdout_console.is_terminal:
+        table = Table(title=f"{result.study}: runs", box=None, pad_edge=False)
+        for col in ("row", "seed", "config hash", "state", "test R@1", "run id"):
+            table.add_column(col, justify="right" if col in ("seed", "test R@1") else "left")
+        for r in result.runs:
+            table.add_row(r.row, str(r.seed), r.config_hash, r.state,
+                          "-" if r.test_recall_at_1 is None else f"{r.test_recall_at_1:.3f}", r.run_id or "-")
+        stdout_console.print(table)
+        return
+    for r in result.runs:
+        r1 = "-" if r.test_recall_at_1 is None else f"{r.test_recall_at_1:.3f}"
+        plain_line(f"run {r.row} seed {r.seed} ({r.config_hash}): {r.state} test R@1 {r1} run {r.run_id or '-'}",
+                   out=True)
 
-    if s.spec.tune is None:
-        return  # the tuner says so, with the file's name
-    rows = [row] if row else (s.spec.tune.rows or list(s.rows))
-    cfgs = [s.runs_of(r)[0].config for r in rows if s.runs_of(r)]
-    store = sqlite_path(tracking_uri())
-    preflight.check_runs(cfgs, outputs=[Path("mlruns"), *([store.parent] if store else [])])
+
+def stopped(study: str, *, stop: KeyboardInterrupt, resume: str) -> None:
+    """A launch stopped by a signal: one line, the exit code of that signal (SIGTERM 143, SIGHUP 129,
+    Ctrl-C 130); SIGUSR1 under Slurm (the time-limit warning) requeues this task first."""
+    import signal
+
+    from orchestrator import workers as w
+
+    if not isinstance(stop, w.LauncherStop):  # Ctrl-C: the CLI's own line (`interrupted; resume with ...`), exit 130
+        on_interrupt(resume)
+        raise stop
+    signum = stop.signum
+    requeued = ""
+    if signum == signal.SIGUSR1:
+        from orchestrator import slurm
+
+        if slurm.requeue_self():
+            requeued = "; this Slurm task is requeued"
+    print_error(f"study {study}: stopped by {signal.Signals(signum).name}; running runs were checkpointed and go back in the queue"
+                f"{requeued}; resume with `{resume}`")
+    raise typer.Exit(code=128 + int(signum))
 
 
 def status_view(snap: ln.Snapshot) -> Group:
@@ -277,16 +309,22 @@ def status_view(snap: ln.Snapshot) -> Group:
                          (f"running {snap.running}", "cyan"), "  ", (f"pending {snap.pending}", "yellow"), "  ",
                          (f"failed {snap.failed}", "red"), f"  of {snap.total}   {_hms(elapsed)}")
     table = Table(box=None, show_header=True, pad_edge=False)
-    for col in ("worker", "device", "run", "progress", "time"):
+    for col in ("worker", "device", "run", "progress", "time", "ETA"):
         table.add_column(col)
+    now = time.time()
     for i, w in sorted(snap.workers.items()):
         if w.state == "running":
-            frac = w.epoch / w.epochs if w.epochs else 0.0
+            within = w.batch / w.batches if w.batches else 0.0  # the epoch in progress, step by step
+            frac = min(1.0, (w.epoch + within) / w.epochs) if w.epochs else 0.0
             bar = "█" * int(frac * 20) + "░" * (20 - int(frac * 20))
-            table.add_row(f"w{i}", w.device, f"{w.row} seed {w.seed} ({w.config_hash})",
-                          f"{bar} epoch {w.epoch}/{w.epochs}", _hms(time.time() - w.started))
+            where = f"epoch {min(w.epoch + 1, w.epochs)}/{w.epochs}" + (f" batch {w.batch}/{w.batches}" if w.batches
+                                                                         else "")
+            last = f"  R@1 {w.metric:.3f}" if w.metric is not None else ""
+            eta = w.eta_s(now=now)
+            table.add_row(f"w{i}", w.device, escape(f"{w.row} seed {w.seed} ({w.config_hash})"),
+                          f"{bar} {where}{last}", _hms(now - w.started), "?" if eta is None else _hms(eta))
         else:
-            table.add_row(f"w{i}", w.device, f"[dim]{w.state}[/]", "", "")
+            table.add_row(f"w{i}", w.device, f"[dim]{w.state}[/]", "", "", "")
     events = Text("\n".join(snap.last_events[-3:]), style="dim")
     return Group(head, table, events)
 

@@ -16,6 +16,7 @@ from orchestrator.cli.common import (
     QuietOpt,
     SetOpt,
     group,
+    load_checked,
     on_interrupt,
     print_error,
     quiet_logging,
@@ -49,7 +50,6 @@ def run(
     storage: StorageOpt = None,
     row: Annotated[str | None, typer.Option("--row", help="Tune only this row.")] = None,
     set_: SetOpt = None,
-    run_fn: Annotated[str | None, typer.Option("--run-fn", hidden=True)] = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Run (or continue) the search of study NAME.
@@ -58,13 +58,12 @@ def run(
     search of its own (Optuna study tune:NAME:ROW+set:<digest>), recorded on the tune parent run.
     """
     from orchestrator import tune as tn
-    from orchestrator.cli.study import load_checked, preflight_tune
+    from orchestrator.preflight import preflight_tune
 
     study = load_checked(name, set_=set_)
     tn.targets(study, row=row)  # a --set on a sampled key, a bad --row: named before the data checks
     quiet_logging(quiet)
-    if run_fn is None:  # a custom run function (the tests' hook) reads no dataset through the runner
-        preflight_tune(study, row=row)
+    preflight_tune(study, row=row)
     on_interrupt(same_command())
     latest: list[tn.TuneSnapshot] = []
 
@@ -79,7 +78,7 @@ def run(
         if live:
             live.start()
         results = tn.run_tune(study, row=row, n_trials=n_trials, timeout_s=timeout, workers=workers,
-                              devices=devices, storage=storage, run_fn=run_fn,
+                              devices=devices, storage=storage,
                               on_update=update if live else None)
     finally:
         if live:
@@ -106,7 +105,6 @@ def best(
     With the --set of a `tune run --set ...`: that search's best (a written row includes the --set).
     """
     from orchestrator import tune as tn
-    from orchestrator.cli.study import load_checked
 
     study = load_checked(name, set_=set_)
     found = tn.best_params(study, row=row, storage=storage)

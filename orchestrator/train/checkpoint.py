@@ -2,10 +2,18 @@
 
 Checkpoints are untrusted input: they are read with `torch.load(weights_only=True)`, so they hold
 only tensors and plain types, RNG states included (`rng_state` / `set_rng_state`).
+
+Durability: a checkpoint is written to a temp file, fsynced, then renamed over the old one, and
+the resumable `last.pt` keeps its predecessor as `last.prev.pt`. A torn `last.pt` (a crash of the
+machine between the rename and the data reaching the disk, a copy cut short, a full disk under a
+careless tool) is therefore never the only copy: `load_resumable` falls back to the previous one,
+or to a fresh start, and says which in the log.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import random
 from collections.abc import Mapping
 from pathlib import Path
@@ -16,12 +24,79 @@ import torch
 
 from orchestrator.util import atomic_write
 
+log = logging.getLogger(__name__)
+
 CHECKPOINT_FORMAT = "i2ploc-checkpoint/1"
+LAST, PREVIOUS = "last.pt", "last.prev.pt"
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (e.g. the disk is full); the previous one is untouched."""
 
 
 def save_atomic(obj: Mapping[str, Any], path: Path) -> None:
-    """torch.save through a temp file in the same folder, then rename: a crash never leaves half a file."""
-    atomic_write(path, lambda fh: torch.save(dict(obj), fh))
+    """torch.save through a temp file in the same folder, fsynced, then renamed: a crash never
+    leaves half a file, and a full disk leaves the old file as it was (CheckpointWriteError)."""
+    def write(fh: Any) -> None:
+        torch.save(dict(obj), fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+    try:
+        atomic_write(path, write)
+    except OSError as err:
+        raise CheckpointWriteError(err.errno, f"could not write checkpoint {path}: {err.strerror or err}") from err
+    except RuntimeError as err:  # torch's zip writer wraps the OSError of a full disk
+        raise CheckpointWriteError(None, f"could not write checkpoint {path}: {err}") from err
+    _fsync_dir(path.parent)
+
+
+def save_resumable(obj: Mapping[str, Any], run_dir: Path) -> Path:
+    """Write run_dir/last.pt, keeping the one before as last.prev.pt (see the module docstring)."""
+    last, prev = run_dir / LAST, run_dir / PREVIOUS
+    if last.is_file():
+        tmp = run_dir / f".{PREVIOUS}.link"
+        tmp.unlink(missing_ok=True)
+        os.link(last, tmp)  # a second name for the current good file, then swapped in atomically
+        os.replace(tmp, prev)
+    save_atomic(obj, last)
+    return last
+
+
+def load_resumable(run_dir: Path) -> dict[str, Any] | None:
+    """The newest readable resumable checkpoint of a run folder: last.pt, else last.prev.pt (logged),
+    else None (a fresh start, logged when there were files). Never raises on a torn file."""
+    tried = []
+    for name in (LAST, PREVIOUS):
+        path = run_dir / name
+        if not path.is_file():
+            continue
+        try:
+            ckpt = load_checkpoint(path)
+        except Exception as err:  # torn zip, wrong format, truncated pickle
+            tried.append(f"{path} ({type(err).__name__}: {str(err).splitlines()[0][:120]})")
+            continue
+        if tried:
+            log.warning("checkpoint %s is unreadable; resuming from the previous one, %s (epoch %s)",
+                        tried[0], path, ckpt.get("epoch"))
+        return ckpt
+    if tried:
+        log.warning("no readable checkpoint in %s (%s): the run starts again from scratch", run_dir, "; ".join(tried))
+    return None
+
+
+def _fsync_dir(folder: Path) -> None:
+    # The rename itself must reach the disk too, or a power cut can bring back the old name.
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
@@ -37,11 +112,9 @@ def load_weights(path: Path) -> dict[str, Any]:
 
 
 def read_run_id(run_dir: Path) -> str | None:
-    """The MLflow run id stored in run_dir/last.pt (None when there is no checkpoint yet)."""
-    path = run_dir / "last.pt"
-    if not path.is_file():
-        return None
-    return load_checkpoint(path).get("mlflow_run_id") or None
+    """The MLflow run id stored in the run's resumable checkpoint (None when there is none, or none readable)."""
+    ckpt = load_resumable(run_dir)
+    return (ckpt.get("mlflow_run_id") or None) if ckpt else None
 
 
 # ------------------------------------------------------------------ RNG state (weights_only-safe)

@@ -24,15 +24,30 @@ from orchestrator.train.precision import autocast
 EVAL_PRECISION = "fp32"
 
 
-def make_loader(ds: Dataset, *, batch_size: int, shuffle: bool, seed: int, workers: int, drop_last: bool = False
-                ) -> DataLoader:
+def make_loader(ds: Dataset, *, batch_size: int, shuffle: bool, seed: int, workers: int, drop_last: bool = False,
+                skip: int = 0) -> DataLoader:
+    """A loader whose order is a function of `seed` alone; `skip` leaves out the first `skip` items of
+    that order without reading them (a run resumed in the middle of an epoch)."""
     # An explicit generator: shuffling and worker seeds never draw from (and so never shift) the
     # global torch RNG, and the order of epoch e is a function of (seed, e) alone.
     gen = torch.Generator()
     gen.manual_seed(seed)
-    return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=workers, drop_last=drop_last,
-                      generator=gen, worker_init_fn=_worker_init if workers else None,
-                      persistent_workers=False)
+    if skip == 0:
+        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=workers, drop_last=drop_last,
+                          generator=gen, worker_init_fn=_worker_init if workers else None,
+                          persistent_workers=False)
+    order = shuffled_order(len(ds), seed=seed) if shuffle else list(range(len(ds)))
+    return DataLoader(ds, batch_size=batch_size, sampler=order[skip:], num_workers=workers, drop_last=drop_last,
+                      generator=gen, worker_init_fn=_worker_init if workers else None, persistent_workers=False)
+
+
+def shuffled_order(n: int, *, seed: int) -> list[int]:
+    """The item order of `make_loader(shuffle=True, seed=seed)`: the loader first draws its workers'
+    base seed from the generator, then the sampler's permutation (a test keeps the two equal)."""
+    gen = torch.Generator()
+    gen.manual_seed(seed)
+    torch.empty((), dtype=torch.int64).random_(generator=gen)
+    return torch.randperm(n, generator=gen).tolist()
 
 
 def _worker_init(worker_id: int) -> None:

@@ -39,10 +39,10 @@ from rich.progress import (
 
 from models.i2ploc import SaliencyI2PLoc
 from models.losses import I2PLoss, build_loss
+from orchestrator import stop
 from orchestrator.config import RunConfig, config_hash
 from orchestrator.log import console
 from orchestrator.tracking import NullTracker, RunTracker
-from orchestrator.train import stop
 from orchestrator.train.checkpoint import (
     CHECKPOINT_FORMAT,
     load_resumable,
@@ -169,11 +169,14 @@ def train(
             "partial": in_epoch,
         }
 
+    def save_resumable_checkpoint(epoch: int, *, in_epoch: dict[str, Any] | None = None) -> None:
+        """last.pt (its predecessor kept), then the hook (uploads it when due, or at once when stopping)."""
+        path = save_resumable(checkpoint(epoch, in_epoch=in_epoch), run_dir)
+        stop_hook(path, stop.requested() is not None)
+
     def save_and_maybe_stop(epoch: int, *, in_epoch: dict[str, Any] | None = None, where: str) -> None:
         """The resumable checkpoint; then, if a stop was requested, Preempted."""
-        path = save_resumable(checkpoint(epoch, in_epoch=in_epoch), run_dir)
-        stopping = stop.requested() is not None
-        stop_hook(path, stopping)
+        save_resumable_checkpoint(epoch, in_epoch=in_epoch)
         stop.check(where)
 
     def validate(epoch: int) -> dict[str, float]:
@@ -202,9 +205,10 @@ def train(
             tracker.log_metrics(metrics, step=0)
             tracker.flush()
             _epoch_line(0, metrics, quiet=quiet)
+            save_resumable_checkpoint(0)
             if epoch_callback:
                 epoch_callback(0, metrics)
-            save_and_maybe_stop(0, where="after validating the untrained model")
+            stop.check("after validating the untrained model")
         elif partial is None:
             stop.check("before the next epoch")  # a stop that came while a resumed run was loading
         last_epoch_s = 0.0
@@ -222,6 +226,8 @@ def train(
 
             def on_stop(state: dict[str, Any], epoch: int = epoch, t_epoch: float = t_epoch) -> None:
                 # after an optimiser step of this epoch, with a stop requested: checkpoint here, then stop
+                nonlocal step
+                step = int(state.pop("step"))  # the schedule's position inside the epoch
                 state = {**state, "train_s": float(state.get("train_s", 0.0)) + time.monotonic() - t_epoch}
                 save_and_maybe_stop(epoch - 1, in_epoch=state, where=f"epoch {epoch}, batch {state['batches']}")
 
@@ -239,9 +245,10 @@ def train(
             progress.update(epoch_task, completed=epoch, info=f"{select_key} {metrics[select_key]:.3f}")
             _epoch_line(epoch, metrics, quiet=quiet)
             last_epoch_s = time.monotonic() - t_epoch
-            if epoch_callback:
+            save_resumable_checkpoint(epoch)
+            if epoch_callback:  # after the checkpoint: a callback that interrupts loses nothing of this epoch
                 epoch_callback(epoch, {**metrics, "train/epoch_loss": epoch_loss})
-            save_and_maybe_stop(epoch, where=f"after epoch {epoch}")
+            stop.check(f"after epoch {epoch}")
 
     final_ckpt = load_resumable(run_dir)
     epochs_done = int(final_ckpt["epoch"]) if final_ckpt else tc.epochs
@@ -341,7 +348,8 @@ def _train_epoch(
             if on_stop is not None and stop.requested() is not None and not last_in_epoch:
                 # A stop between two optimiser steps: nothing is half-done (no accumulated gradient).
                 progress.remove_task(task)
-                on_stop({"epoch": epoch, "batches": i + 1, "sums": dict(sums), "seen": seen, "skipped": skipped})
+                on_stop({"epoch": epoch, "batches": i + 1, "sums": dict(sums), "seen": seen, "skipped": skipped,
+                         "step": step, "train_s": float(carry.get("train_s", 0.0)) if carry else 0.0})
         rate_now = seen / max(time.monotonic() - t_start, 1e-9)
         progress.update(task, advance=1, info=f"loss {sums['total'] / max(seen, 1):.4f}  {rate_now:.1f} samples/s")
         if last_in_epoch:

@@ -192,7 +192,7 @@ def run_tune(
     storage: str | None = None,
     queue_dir: Path | None = None,
     checkpoints: Path | None = None,
-    run_fn: str | None = None,
+    run_fn: w.RunFn | None = None,
     grace_s: int | None = None,
     on_update: Callable[[TuneSnapshot], None] | None = None,
     poll_s: float = 1.0,
@@ -223,7 +223,7 @@ def run_tune(
 
 def _tune_one(target: Target, *, qs: QueueStorage, storage: str | None, queue_dir: Path | None,
               n_trials: int | None, timeout: float | None, slots: list[str], checkpoints: Path | None,
-              run_fn: str | None, grace_s: int | None, on_update: Callable[[TuneSnapshot], None] | None,
+              run_fn: w.RunFn | None, grace_s: int | None, on_update: Callable[[TuneSnapshot], None] | None,
               poll_s: float, tracking_uri: str) -> TuneResult:
     from orchestrator import tracking
 
@@ -239,7 +239,7 @@ def _tune_one(target: Target, *, qs: QueueStorage, storage: str | None, queue_di
     specs = [TuneWorkerSpec(index=i, device=d, threads=threads, study_path=str(target.study.path), row=target.row,
                             storage_url=storage, queue_dir=str(queue_dir) if queue_dir else None,
                             parent_run_id=parent, checkpoints=str(checkpoints or TUNE_CHECKPOINTS), n_trials=n_trials,
-                            deadline=t0 + timeout if timeout else None, run_fn=run_fn or w.DEFAULT_RUN_FN,
+                            deadline=t0 + timeout if timeout else None, run_fn=run_fn or w.default_run_fn,
                             tracking_uri=tracking_uri, grace_s=grace_s,
                             overrides=json.dumps(target.study.overrides, sort_keys=True))
              for i, d in enumerate(slots)]

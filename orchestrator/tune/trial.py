@@ -25,6 +25,7 @@ from orchestrator import tags as T
 from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN
 from orchestrator.errors import ConfigError, StopRun
+from orchestrator.stop import Preempted
 from orchestrator.storage import QueueStorage, open_storage
 from orchestrator.tune.objective import objective_values
 from orchestrator.tune.space import (
@@ -144,7 +145,7 @@ def worker_main(spec: TuneWorkerSpec) -> int:
     run_fn = w.prepare_process(spec)
     try:
         return work(spec, run_fn=run_fn)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Preempted):
         return 0
 
 
@@ -161,10 +162,10 @@ def work(spec: TuneWorkerSpec, *, run_fn: Callable[..., Any] | None = None) -> i
                        existing=len(probe.get_trials(deepcopy=False)))
     study = open_study(target, qs, sampler=make_sampler(target.spec, seed=seed, n_trials=spec.n_trials),
                        n_trials=spec.n_trials)
-    run_fn = run_fn or w.load_run_fn(spec.run_fn)
+    run_fn = run_fn or spec.run_fn
     dists = distributions(target.spec.space)
     ran = 0
-    while True:
+    while not w.stop_requested():
         if spec.deadline is not None and time.time() > spec.deadline:
             break
         sweep(study, qs=qs, host=host)
@@ -265,8 +266,8 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
                 out = run_fn(cfg, run_dir=run_dir, experiment=target.study.name,
                              run_name=f"trial {trial.number} {target.row} seed={seed}", tags=tags,
                              parent_run_id=spec.parent_run_id, epoch_callback=on_epoch, quiet=True)
-            except KeyboardInterrupt:
-                # Interrupted, not failed: the next session retries it from its checkpoint.
+            except (KeyboardInterrupt, Preempted):
+                # Interrupted, not failed: the next session (or a live worker) retries it from its checkpoint.
                 _finish(study, trial, state=TrialState.FAIL, attrs={A_OUTCOME: RELEASED})
                 raise
             except Exception as err:  # a bug in the run function: the search goes on

@@ -15,6 +15,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+import study_runfns
 from optuna.trial import TrialState
 
 from orchestrator import queue as q
@@ -28,7 +29,7 @@ from orchestrator.study import load_study, with_overrides
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
-RUN_FN = "study_runfns:sleepy_run"
+RUN_FN = study_runfns.sleepy_run
 
 STUDY = """\
 name: qt
@@ -204,9 +205,10 @@ def test_postgres_two_workers_run_each_run_once(ws: Path, postgres_url: str) -> 
 def _kill_and_resume(ws: Path, storage: str | None, name: str) -> None:
     _write_study(ws, epochs=8, name=name)
     study = load_study(name)
-    code = ("import sys\nfrom orchestrator.launch import run_study\nfrom orchestrator.study import load_study\n"
+    code = ("import sys\nimport study_runfns\nfrom orchestrator.launch import run_study\n"
+            "from orchestrator.study import load_study\n"
             f"r = run_study(load_study({name!r}), workers=2, devices='cpu', storage=sys.argv[1] or None, "
-            f"run_fn={RUN_FN!r}, log_report=False)\nsys.exit(0 if r.complete else 1)\n")
+            "run_fn=study_runfns.sleepy_run, log_report=False)\nsys.exit(0 if r.complete else 1)\n")
     proc = subprocess.Popen([sys.executable, "-c", code, storage or ""], cwd=ws)
     try:
         victim = _wait_for_progress(ws, study=name, epochs=2, timeout=120)

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import optuna
 import pytest
+import study_runfns
+import tune_runfns
 from optuna.storages.journal import JournalFileBackend, JournalStorage
 from optuna.trial import TrialState
 
@@ -31,7 +33,7 @@ from orchestrator.study import load_study
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
-STUDY_RUN_FN, TUNE_RUN_FN = "study_runfns:sleepy_run", "tune_runfns:quick_run"
+STUDY_RUN_FN, TUNE_RUN_FN = study_runfns.sleepy_run, tune_runfns.quick_run
 
 STUDY = """\
 name: {name}

@@ -75,34 +75,86 @@ def test_pid_alive_sees_a_zombie_as_gone() -> None:
     assert w.pid_alive(os.getpid())
 
 
-def test_two_terminations_end_the_worker_once_without_a_race_error() -> None:
-    """The launcher's SIGTERM and the terminal's SIGINT arrive together: one KeyboardInterrupt, a
-    clean-up that the second signal does not cut short, no 'Signal 15 ignored due to race condition'."""
-    code = (
-        "import signal, sys, time\n"
-        "from orchestrator.workers import raise_interrupt\n"
-        "signal.signal(signal.SIGTERM, raise_interrupt)\n"
-        "signal.signal(signal.SIGINT, raise_interrupt)\n"
-        "print('ready', flush=True)\n"
-        "try:\n"
-        # Short sleeps, as a worker's loop: a process-directed signal may land on a BLAS pool thread
-        # (numpy's, imported with the module), and then only wakes the main thread at its next bytecode.
-        "    for _ in range(300):\n"
-        "        time.sleep(0.1)\n"
-        "except KeyboardInterrupt:\n"
-        "    time.sleep(0.5)  # the clean-up, during which the second signal arrives\n"
-        "    print('cleaned up', flush=True)\n"
-    )
+_STOPPABLE = (
+    "import signal, sys, time\n"
+    "from orchestrator import stop\n"
+    "stop.install()\n"
+    "print('ready', flush=True)\n"
+    "try:\n"
+    # Short sleeps, as a training loop's steps: a process-directed signal may land on a BLAS pool
+    # thread, and then only wakes the main thread at its next bytecode.
+    "    for step in range(300):\n"
+    "        time.sleep(0.1)\n"
+    "        if stop.requested():\n"
+    "            time.sleep(0.5)  # the checkpoint, during which the second signal arrives\n"
+    "            print('stopped after step', step, stop.requested(), flush=True)\n"
+    "            sys.exit(0)\n"
+    "    print('never stopped', flush=True)\n"
+    "except KeyboardInterrupt:\n"
+    "    print('interrupted at once', flush=True)\n"
+)
+
+
+def _stoppable() -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-c", _STOPPABLE], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    time.sleep(0.2)  # inside the loop
+    return proc
+
+
+def test_the_launchers_sigterm_after_the_terminals_sigint_is_one_graceful_stop() -> None:
+    """The terminal's SIGINT and the launcher's forwarded SIGTERM arrive together: the first asks for
+    a stop at the next step, the second does not cut the checkpoint short; no race error."""
     for _ in range(3):  # the race needs both signals pending at once: try it a few times
-        proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
-        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-        time.sleep(0.2)  # inside the sleep
-        os.kill(proc.pid, signal.SIGTERM)
+        proc = _stoppable()
         os.kill(proc.pid, signal.SIGINT)
+        os.kill(proc.pid, signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
-        assert proc.returncode == 0 and "cleaned up" in out, err
+        assert proc.returncode == 0 and "stopped after step" in out and "stopped by SIGINT" in out, (out, err)
         assert "race condition" not in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1])
+def test_a_scheduler_signal_asks_for_a_stop_at_the_next_step(sig: signal.Signals) -> None:
+    proc = _stoppable()
+    os.kill(proc.pid, sig)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and f"stopped by {sig.name}" in out, (out, err)
+
+
+def test_ctrl_c_twice_interrupts_at_once() -> None:
+    proc = _stoppable()
+    os.kill(proc.pid, signal.SIGINT)
+    time.sleep(0.2)  # inside the "checkpoint"
+    os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert "interrupted at once" in out and "stopped after step" not in out, (out, err)
+
+
+def test_gpu_indices_map_into_the_visible_mask(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A worker given device 1 under CUDA_VISIBLE_DEVICES=2,3 gets physical GPU 3; an index past the
+    mask is an error naming what is visible."""
+    from orchestrator.errors import UserError
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "2,3")
+    assert w.visible_gpus() == ["2", "3"]
+    assert w.parse_devices(None, workers=None) == ["0", "1"]
+    assert [w.physical_gpu(d) for d in w.parse_devices("0,1", workers=4)] == ["2", "3", "2", "3"]
+    with pytest.raises(UserError, match=r"GPU 3 is not visible.*CUDA_VISIBLE_DEVICES=2,3.*indices 0-1"):
+        w.parse_devices("3", workers=None)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    with pytest.raises(UserError, match="no GPU is visible"):
+        w.parse_devices("0", workers=None)
+
+
+def test_slurm_allocation_gives_the_gpus_when_no_mask_is_set(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    monkeypatch.setenv("SLURM_JOB_ID", "77")
+    monkeypatch.setenv("SLURM_JOB_GPUS", "4,6")
+    monkeypatch.setenv("SLURM_STEP_GPUS", "4,6")
+    assert w.visible_gpus() == ["4", "6"]
+    assert w.physical_gpu("1") == "6"
 
 
 @pytest.mark.parametrize("devices, workers, expected", [(None, 2, None), ("cpu", 3, ["cpu"] * 3)])

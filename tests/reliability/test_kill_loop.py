@@ -302,8 +302,9 @@ def test_one_kill9_of_launcher_and_workers_leaves_no_ghost(tmp_path: Path, monke
     _create_store(ws)
     env = {"I2PLOC_TEST_LOG": str(ws / "exec.log"), "I2PLOC_TEST_EPOCH_S": "0.5",
            "PYTHONPATH": os.pathsep.join([str(RUNFNS), str(RUNFNS.parents[1])])}
-    code = ("import sys\nfrom orchestrator.launch import run_study\nfrom orchestrator.study import load_study\n"
-            f"r = run_study(load_study({QUICK!r}), workers=2, devices='cpu', run_fn='study_runfns:sleepy_run', "
+    code = ("import sys\nimport study_runfns\nfrom orchestrator.launch import run_study\n"
+            "from orchestrator.study import load_study\n"
+            f"r = run_study(load_study({QUICK!r}), workers=2, devices='cpu', run_fn=study_runfns.sleepy_run, "
             "log_report=False)\nsys.exit(0 if r.complete else 1)\n")
     argv = [sys.executable, "-c", code]
     progress = ws / "mlruns" / "checkpoints" / QUICK

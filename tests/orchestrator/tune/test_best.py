@@ -12,13 +12,19 @@ from orchestrator import tune as tn
 from orchestrator.study import load_study
 
 
-def test_cli_tune_and_best_write_row(env: Path) -> None:
+def test_cli_tune_and_best_write_row(env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import orchestrator.preflight
+    import orchestrator.runner
     from orchestrator.cli.main import app
+
+    # the stand-in run function in this process (the session's one CPU worker runs here); it reads no dataset
+    monkeypatch.setattr(orchestrator.runner, "execute_run", RUN_FN)
+    monkeypatch.setattr(orchestrator.preflight, "check_runs", lambda *args, **kwargs: None)
 
     path = write_study(env, name="cc", n_trials=4, epochs=2, pruner="none")
     before = path.read_text()
     runner = CliRunner()
-    r = runner.invoke(app, ["tune", "run", str(path), "--n-trials", "4", "--run-fn", RUN_FN, "-q"])
+    r = runner.invoke(app, ["tune", "run", str(path), "--n-trials", "4", "-q"])
     assert r.exit_code == 0, r.output
     assert "tune:cc:full: 4 trials" in r.output
     r = runner.invoke(app, ["tune", "best", str(path)])

@@ -18,7 +18,7 @@ import optuna
 import pytest
 import tune_runfns
 from optuna.trial import TrialState
-from tune_cases import RUN_FN, assert_states_match, child_runs, optuna_trials, write_study
+from tune_cases import CLI_WITH_STAND_IN, RUN_FN, assert_states_match, child_runs, optuna_trials, write_study
 
 from orchestrator import tags as T
 from orchestrator import tracking
@@ -101,7 +101,7 @@ def test_two_objectives_give_a_pareto_front_without_pruning(env: Path) -> None:
 
 
 def _cli(args: list[str], *, env_dir: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", *args], cwd=env_dir, env=os.environ.copy(),
+    return subprocess.Popen([sys.executable, "-c", CLI_WITH_STAND_IN, *args], cwd=env_dir, env=os.environ.copy(),
                             stdout=open(env_dir / "cli.log", "ab"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -109,7 +109,7 @@ def _cli(args: list[str], *, env_dir: Path) -> subprocess.Popen[bytes]:
 def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = write_study(env, name="kk", n_trials=5, epochs=4, pruner="none")
     monkeypatch.setenv("I2PLOC_TEST_EPOCH_S", "0.5")
-    proc = _cli(["tune", "run", str(path), "--run-fn", RUN_FN, "-q"], env_dir=env)
+    proc = _cli(["tune", "run", str(path), "-q"], env_dir=env)
     deadline = time.time() + 150
     victim = None
     try:
@@ -136,7 +136,7 @@ def test_resume_after_kill9_counts_no_trial_twice(env: Path, monkeypatch: pytest
     assert optuna_trials("kk")[victim.number].state == TrialState.RUNNING  # left behind by the dead process
 
     monkeypatch.setenv("I2PLOC_TEST_EPOCH_S", "0.01")
-    again = _cli(["tune", "run", str(path), "--run-fn", RUN_FN, "-q"], env_dir=env)
+    again = _cli(["tune", "run", str(path), "-q"], env_dir=env)
     assert again.wait(timeout=240) == 0, (env / "cli.log").read_text()[-3000:]
     trials = optuna_trials("kk")
     assert tn.budget_used(trials) == 5

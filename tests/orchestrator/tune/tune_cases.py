@@ -6,14 +6,27 @@ from __future__ import annotations
 from pathlib import Path
 
 import optuna
+from tune_runfns import quick_run
 
 from orchestrator import tags as T
 from orchestrator import tracking
 from orchestrator import tune as tn
 from orchestrator.storage import open_storage
 
-RUN_FN = "tune_runfns:quick_run"
+RUN_FN = quick_run  # the tuning tests' stand-in for runner.execute_run
 STATUS = {"COMPLETE": "FINISHED", "PRUNED": "KILLED", "FAIL": "FAILED"}
+
+# The CLI runs the real runner on a real dataset; its tests swap in the stand-in run function in
+# the process that runs the CLI (the tune session's one CPU worker runs in that process), and skip
+# the dataset checks (the stand-in reads no dataset).
+CLI_WITH_STAND_IN = (
+    "import sys\n"
+    "import orchestrator.preflight as preflight, orchestrator.runner as runner, tune_runfns\n"
+    "runner.execute_run = tune_runfns.quick_run\n"
+    "preflight.check_runs = lambda *args, **kwargs: None\n"
+    "from orchestrator.cli.main import run\n"
+    "sys.exit(run(sys.argv[1:]))\n"
+)
 
 STUDY = """\
 # a study file with comments that --write-row must keep
