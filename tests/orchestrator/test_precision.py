@@ -8,13 +8,13 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from models.config import MODEL_PRESETS, ModelConfig
 from models.i2ploc import build_model
+from orchestrator.config import resolve_config
 from orchestrator.train.precision import TrainForward, autocast, frozen_cast_weights
 
 CPU = torch.device("cpu")
 # The tiny preset with one of its two ViT blocks frozen, as the paper freezes the first 8 of 12.
-CFG = ModelConfig(**{**MODEL_PRESETS["tiny"], "image_trainable_blocks": 1})
+CFG = resolve_config(preset="tiny", overrides={"model.image_trainable_blocks": 1}).model
 
 
 class CountCasts(TorchDispatchMode):
