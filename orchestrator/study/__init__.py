@@ -10,6 +10,7 @@ from orchestrator.study.expand import (
     load_study,
     parse_study,
     with_overrides,
+    with_seeds,
 )
 from orchestrator.study.plan import PlanEntry, RunRecord, RunState, make_plan, remaining_seconds, run_state
 from orchestrator.study.spec import (
@@ -18,8 +19,10 @@ from orchestrator.study.spec import (
     SEED_KEY,
     ParamSpec,
     Reference,
+    SeedRule,
     StudySpec,
     TuneSpec,
+    Until,
     add_row,
     list_studies,
     read_raw,
@@ -28,7 +31,7 @@ from orchestrator.study.spec import (
 
 __all__ = [
     "DEFAULT_METRICS", "PACKAGE_STUDIES", "SEED_KEY", "ParamSpec", "PlanEntry", "PlannedRun", "Reference",
-    "RunRecord", "RunState", "Study", "StudySpec", "TuneSpec", "add_row", "expand", "flatten_overrides",
+    "RunRecord", "RunState", "SeedRule", "Study", "StudySpec", "TuneSpec", "Until", "with_seeds", "add_row", "expand", "flatten_overrides",
     "list_studies", "load_study", "make_plan", "parse_study", "read_raw", "remaining_seconds", "run_state",
     "study_path", "with_overrides",
 ]

@@ -79,6 +79,26 @@ class Study:
         }
 
 
+def with_seeds(study: Study, counts: Mapping[str, int]) -> Study:
+    """The study with each row trained on the first `counts[row]` seeds of its seed rule (orchestrator.rounds).
+
+    A row's runs are its first run's config with only `train.seed` changed: the same configs (and config
+    hashes) that a list of these seeds in the study file gives."""
+    rule = study.spec.seed_rule
+    if rule is None:
+        raise ConfigError(f"{study.path}: 'seeds' is a list, not a rule with start/max/until")
+    runs: list[PlannedRun] = []
+    for row in study.rows:
+        first = study.runs_of(row)[0]
+        n = counts.get(row, rule.start)
+        if not 1 <= n <= rule.max:
+            raise ValueError(f"row {row!r}: {n} seeds is outside 1..{rule.max}")
+        for seed in rule.numbers[:n]:
+            cfg = first.config.model_copy(update={"train": first.config.train.model_copy(update={"seed": seed})})
+            runs.append(PlannedRun(row=row, seed=seed, config=cfg, config_hash=config_hash(cfg)))
+    return Study(spec=study.spec, path=study.path, rows=study.rows, runs=tuple(runs), overrides=study.overrides)
+
+
 # --------------------------------------------------------------------------- loading
 def load_study(name_or_path: str | Path, *, search: Sequence[Path] | None = None) -> Study:
     path = study_path(str(name_or_path), search=search)

@@ -101,6 +101,37 @@ class TuneSpec(Strict):
         return self
 
 
+# --------------------------------------------------------------------------- seeds until the answer is clear
+class Until(Strict):
+    """When a row has seeds enough: its Delta interval against the baseline is at most this wide."""
+
+    halfwidth: float = Field(gt=0, allow_inf_nan=False)  # in the metric's printed unit: points for recall@N
+    metric: str = "test/recall@1"  # the interval's metric (the report's compared metric by default)
+
+
+class SeedRule(Strict):
+    """`seeds: {start: 3, max: 16, until: {halfwidth: 3.0}}`: every row trains seeds first .. first+start-1,
+    then rounds add `step` seeds to the rows whose Delta interval is wider than `until.halfwidth`, up to
+    `max` (orchestrator.rounds). The rule looks at interval widths only, never at significance."""
+
+    start: StrictInt = Field(ge=2)  # 2 seeds are the fewest with a seed variance
+    max: StrictInt = Field(ge=2)
+    step: StrictInt = Field(2, ge=1)
+    first: StrictInt = Field(0, ge=0)  # the seed numbers are first, first + 1, ...
+    until: Until
+
+    @model_validator(mode="after")
+    def _check(self) -> SeedRule:
+        if self.max < self.start:
+            raise ValueError(f"'max' ({self.max}) is below 'start' ({self.start})")
+        return self
+
+    @property
+    def numbers(self) -> list[int]:
+        """Every seed the rule may use, in the order rounds add them."""
+        return list(range(self.first, self.first + self.max))
+
+
 # --------------------------------------------------------------------------- study file
 class Reference(Strict):
     """Published numbers shown beside ours: recall@N in percent, max_f1 in [0, 1], as papers print them."""
@@ -114,12 +145,33 @@ class StudySpec(Strict):
     description: str = ""
     base: dict[str, Any] = Field(default_factory=dict)  # preset + sections or dotted keys
     seeds: list[StrictInt] = Field(default_factory=lambda: [0], min_length=1)  # StrictInt: `true` is no seed
+    # set from the form `seeds: {start, max, until}` (`seeds` then holds the start seeds, every row's first
+    # round); never written by hand, and no part of any run's config (existing config hashes do not change)
+    seed_rule: SeedRule | None = Field(None, exclude=True)
     baseline: str | None = None  # a row name; deltas and significance tests are against it
     rows: dict[str, dict[str, Any]] | None = None  # row name -> overrides (dotted keys or sections)
     grid: dict[str, list[Any]] | None = None  # dotted key -> values; crossed with the rows
     switches: dict[str, str] | None = None  # check-mark column -> "key" (truthy) or "key=value"
     reference: Reference | None = None
     tune: TuneSpec | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _seed_rule(cls, data: Any) -> Any:
+        if not isinstance(data, Mapping):
+            return data
+        if "seed_rule" in data:
+            raise ValueError("'seed_rule' is not a study key: write seeds: {start: 3, max: 16, until: {halfwidth: 3.0}}")
+        seeds = data.get("seeds")
+        if not isinstance(seeds, Mapping):
+            return data
+        try:
+            rule = SeedRule.model_validate(seeds)
+        except ValidationError as err:  # named as the user wrote it: seeds.until.halfwidth, not seed_rule...
+            first = err.errors()[0]
+            where = ".".join(["seeds", *(str(p) for p in first["loc"])])
+            raise ValueError(f"{where}: {first['msg']} (seeds: {{start: 3, max: 16, until: {{halfwidth: 3.0}}}})") from None
+        return {**data, "seeds": rule.numbers[:rule.start], "seed_rule": rule}
 
     @field_validator("seeds")
     @classmethod
