@@ -19,6 +19,7 @@ from orchestrator.errors import ConfigError, DataError, UserError
 if TYPE_CHECKING:
     from orchestrator.config import RunConfig
     from orchestrator.data.format import PreparedDataset
+    from orchestrator.study import Study
 
 
 def check_writable(folder: Path, *, what: str) -> None:
@@ -187,3 +188,28 @@ def check_checkpoint(path: Path) -> None:
     except (RuntimeError, TypeError, ValueError) as err:
         first = " ".join(str(err).split())
         raise UserError(f"--checkpoint {path}: its weights do not fit its config's model ({first[:200]})") from None
+
+
+def _outputs() -> list[Path]:
+    """What a run writes: mlruns/ and a local tracking store's folder."""
+    from orchestrator.uri import sqlite_path, tracking_uri
+
+    store = sqlite_path(tracking_uri())
+    return [Path("mlruns"), *([store.parent] if store else [])]
+
+
+def preflight_study(s: Study) -> None:
+    """Before any worker of `study run / work` starts: every unfinished run's data, batch and
+    pretrained weights; the output folders."""
+    from orchestrator.launch import finished_hashes
+
+    done = finished_hashes(s)  # a store that does not exist yet is not created by reading it
+    check_runs([r.config for r in s.unique_runs() if r.config_hash not in done], outputs=_outputs())
+
+
+def preflight_tune(s: Study, *, row: str | None) -> None:
+    """Before a tuning worker starts: the tuned rows' data, batch and pretrained weights; the outputs."""
+    if s.spec.tune is None:
+        return  # the tuner says so, with the file's name
+    rows = [row] if row else (s.spec.tune.rows or list(s.rows))
+    check_runs([s.runs_of(r)[0].config for r in rows if s.runs_of(r)], outputs=_outputs())

@@ -13,12 +13,18 @@ import shlex
 from collections.abc import Sequence
 from enum import StrEnum
 from importlib.metadata import PackageNotFoundError, version
-from typing import Annotated, Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.markup import escape
+from rich.table import Table
 
-from orchestrator.log import console, setup_logging
+from orchestrator.log import console, setup_logging, stdout_console
+
+if TYPE_CHECKING:
+    from orchestrator import report as rp
+    from orchestrator import study as st
 
 
 class Preset(StrEnum):  # orchestrator.config.PRESETS (a test keeps the two equal)
@@ -136,3 +142,58 @@ def print_error(message: str) -> None:
     # One line, no traceback: the message itself names the file, key or value at fault.
     line = " ".join(str(message).split())
     console.print(f"[bold red]error:[/] {escape(line)}", markup=True, highlight=False, soft_wrap=True)
+
+
+# ------------------------------------------------------------------ helpers several commands share
+# (here, below the commands, so that a command module imports library code and this module only)
+
+
+def load_checked(name: str | Path, *, set_: list[str] | None = None) -> st.Study:
+    """The study, its file checked first: UTF-8 YAML with no key given twice (names the line); a
+    command's `--set key=value` on top of every row (checked in full here, before anything runs)."""
+    from orchestrator import preflight
+    from orchestrator import study as st
+    from orchestrator.config import parse_set_options
+
+    overrides = parse_set_options(set_ or [])  # a malformed --set fails before the file is even read
+    preflight.check_study_file(st.study_path(str(name)))
+    return st.with_overrides(st.load_study(name), overrides)
+
+
+def run_command(name: str, *, set_: list[str] | None = None) -> str:
+    """The `i2ploc study run` command (shell-quoted) that makes or resumes the runs of NAME with these --set."""
+    return shlex.join(["i2ploc", "study", "run", name, *(a for x in set_ or [] for a in ("--set", x))])
+
+
+def metrics_table(metrics: dict[str, float], *, title: str) -> Table:
+    """Rows: split (val / test) x direction; columns: R@N, max F1, AP (`train` and `eval` print it)."""
+    table = Table(title=title)
+    table.add_column("split")
+    cols = ["recall@1", "recall@5", "recall@10", "recall@15", "recall@20", "max_f1", "ap"]
+    for c in cols:
+        table.add_column(c.replace("recall", "R"), justify="right")
+    prefixes = sorted({k.split("/")[0] for k in metrics if "/" in k}, key=lambda p: (p != "val", p))
+    for prefix in prefixes:
+        for direction, label in (("", "2D->3D"), ("3d2d/", "3D->2D")):
+            values = [metrics.get(f"{prefix}/{direction}{c}") for c in cols]
+            if all(v is None for v in values):
+                continue
+            table.add_row(f"{prefix} {label}", *("-" if v is None else f"{100 * v:.1f}" if "recall" in c else f"{v:.3f}"
+                                                 for c, v in zip(cols, values, strict=True)))
+    return table
+
+
+def print_report(*tables: rp.Report) -> None:
+    """A study's report tables in the terminal (`report` and `demo`)."""
+    from rich.console import Console
+
+    from orchestrator import report as rp
+
+    # Piped or redirected (e.g. `make demo | tee`), rich would squeeze the table into 80 columns; COLUMNS, when
+    # set, is the width asked for. In a terminal, columns that do not fit are left out and named.
+    columns = os.environ.get("COLUMNS", "")
+    if stdout_console.is_terminal:
+        out = stdout_console
+    else:
+        out = Console(width=int(columns) if columns.isdigit() and int(columns) > 0 else 220)
+    out.print(rp.render_many(tables, fmt="rich", width=out.width))

@@ -8,9 +8,17 @@ from typing import Annotated
 
 import typer
 
-from orchestrator.cli import report as report_cli
 from orchestrator.cli import study as study_cli
-from orchestrator.cli.common import WORLD_STAMP, DevicesOpt, QuietOpt, SetOpt, quiet_logging, world_stamp
+from orchestrator.cli.common import (
+    WORLD_STAMP,
+    DevicesOpt,
+    QuietOpt,
+    SetOpt,
+    load_checked,
+    print_report,
+    quiet_logging,
+    world_stamp,
+)
 from orchestrator.data.layout import DEFAULT_LAYOUT
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
@@ -44,7 +52,7 @@ def demo(
     from orchestrator import report as rp
     from orchestrator import workers as q
 
-    study = study_cli.load_checked(DEMO_STUDY, set_=set_)  # a bad --set: one line, nothing generated
+    study = load_checked(DEMO_STUDY, set_=set_)  # a bad --set: one line, nothing generated
     quiet_logging(quiet)
     data = Path(study.runs[0].config.data.path)
     world = _world_stamp()
@@ -70,7 +78,7 @@ def demo(
     finally:
         table = rp.build_report(study)
         if any(r.seeds for r in table.rows):
-            report_cli.print_report(table)
+            print_report(table)
         stdout_console.print("Open the runs in MLflow:\n  " + mlflow_command(tracking_uri()),
                              highlight=False, soft_wrap=True)  # one line, to copy as it is
 

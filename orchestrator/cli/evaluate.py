@@ -8,8 +8,16 @@ from typing import Annotated
 
 import typer
 
-from orchestrator.cli.common import DataOpt, DevicesOpt, QuietOpt, SetOpt, Split, print_error, quiet_logging
-from orchestrator.cli.train import metrics_table
+from orchestrator.cli.common import (
+    DataOpt,
+    DevicesOpt,
+    QuietOpt,
+    SetOpt,
+    Split,
+    metrics_table,
+    print_error,
+    quiet_logging,
+)
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
 

@@ -5,17 +5,13 @@ from __future__ import annotations
 import re
 from enum import StrEnum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
-from rich.console import Console
 
-from orchestrator.cli.common import QuietOpt, SetOpt, quiet_logging
+from orchestrator.cli.common import QuietOpt, SetOpt, load_checked, print_report, quiet_logging, run_command
 from orchestrator.errors import UserError
 from orchestrator.log import stdout_console
-
-if TYPE_CHECKING:
-    from orchestrator import report as rp
 
 
 class ReportFormat(StrEnum):  # orchestrator.report.FORMATS (a test keeps the two equal)
@@ -73,7 +69,6 @@ def report(
 ) -> None:
     """The ablation table of a study: mean ± std over seeds, 95% intervals, Δ with its interval and test vs the baseline."""
     from orchestrator import report as rp
-    from orchestrator.cli.study import load_checked, run_command
 
     quiet_logging(quiet)
     metrics = tuple(metric_column(m) for m in metric or ()) or None  # None: the default columns
@@ -112,18 +107,3 @@ def write_text(path: Path, text: str) -> None:
         atomic_write(path, text)
     except OSError as err:
         raise UserError(f"--out {path}: cannot write ({err.strerror or type(err).__name__})") from None
-
-
-def print_report(*tables: rp.Report) -> None:
-    # Piped or redirected (e.g. `make demo | tee`), rich would squeeze the table into 80 columns; COLUMNS, when
-    # set, is the width asked for. In a terminal, columns that do not fit are left out and named.
-    import os
-
-    from orchestrator import report as rp
-
-    columns = os.environ.get("COLUMNS", "")
-    if stdout_console.is_terminal:
-        console = stdout_console
-    else:
-        console = Console(width=int(columns) if columns.isdigit() and int(columns) > 0 else 220)
-    console.print(rp.render_many(tables, fmt="rich", width=console.width))

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from orchestrator.cli.common import (
     DataOpt,
@@ -15,6 +14,7 @@ from orchestrator.cli.common import (
     PresetOpt,
     QuietOpt,
     SetOpt,
+    metrics_table,
     on_interrupt,
     print_error,
     quiet_logging,
@@ -26,24 +26,6 @@ from orchestrator.log import stdout_console
 ResumeOpt = Annotated[str | None, typer.Option("--resume", help="MLflow run id of a training run to continue.")]
 ExperimentOpt = Annotated[str, typer.Option("--experiment", "-e", help="MLflow experiment of a new run.")]
 RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Checkpoint folder (default: outputs/runs/<name>).")]
-
-
-def metrics_table(metrics: dict[str, float], *, title: str) -> Table:
-    """Rows: split (val / test) x direction; columns: R@N, max F1, AP."""
-    table = Table(title=title)
-    table.add_column("split")
-    cols = ["recall@1", "recall@5", "recall@10", "recall@15", "recall@20", "max_f1", "ap"]
-    for c in cols:
-        table.add_column(c.replace("recall", "R"), justify="right")
-    prefixes = sorted({k.split("/")[0] for k in metrics if "/" in k}, key=lambda p: (p != "val", p))
-    for prefix in prefixes:
-        for direction, label in (("", "2D->3D"), ("3d2d/", "3D->2D")):
-            values = [metrics.get(f"{prefix}/{direction}{c}") for c in cols]
-            if all(v is None for v in values):
-                continue
-            table.add_row(f"{prefix} {label}", *("-" if v is None else f"{100 * v:.1f}" if "recall" in c else f"{v:.3f}"
-                                                 for c, v in zip(cols, values, strict=True)))
-    return table
 
 
 def train(
