@@ -258,6 +258,8 @@ def render_script(spec: SubmitSpec) -> str:
         "# from its artifact store.",
         f"export MLFLOW_TRACKING_URI={shlex.quote(spec.tracking_uri)}",
         "export PYTHONUNBUFFERED=1  # log lines reach the task's log as they are written",
+        "# The log is a file: no progress bars or per-run links from MLflow in it.",
+        "export MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR=false MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT=true",
         "",
         'echo "[i2ploc] $(date -u +%Y-%m-%dT%H:%M:%SZ) task ${SLURM_ARRAY_TASK_ID} of job ${SLURM_ARRAY_JOB_ID}'
         ' (restart ${SLURM_RESTART_COUNT:-0}) on $(hostname)"',

@@ -244,16 +244,21 @@ def _check_outcome(study: Study, *, preempted: str, before: dict[str, str], case
     stopped_at = int(re.search(r"epoch=(\d+)", before[T.LAST_CHECKPOINT]).group(1))
     assert 1 <= stopped_at < EPOCHS, before[T.LAST_CHECKPOINT]
     # its checkpoint came from the artifact store: the run folder it resumed in is another task's or
-    # another restart's, which never held it
-    logs = study.logs()
-    resumed_in = [k for k, v in logs.items() if f"resuming run {preempted} from its checkpoint in the artifact store" in v]
-    assert resumed_in, study.tail()
+    # another restart's, which never held it, and it went on from the epoch after the stop
     dir_before, dir_after = before.get(T.RUN_DIR, "?"), after.data.tags.get(T.RUN_DIR, "?")
     assert dir_before != dir_after, (dir_before, dir_after)
-    # the task logs are readable progress: per-epoch lines from every task that trained
+    # the task logs are readable progress: per-epoch lines from every task; the preempted run's
+    # epochs each appear once, those after the stop in the log of the task that resumed it
+    logs = study.logs()
     assert len(logs) == 2, list(logs)
     for k, text in logs.items():
         assert re.search(rf"epoch [1-{EPOCHS}]/{EPOCHS}", text), (k, text[-2000:])
+    epoch_line = re.compile(rf"\({h}\) epoch (\d+)/{EPOCHS}")
+    printed = sorted(int(e) for text in logs.values() for e in epoch_line.findall(text))
+    assert printed == list(range(1, EPOCHS + 1)), (printed, study.tail())
+    resumed_in = [k for k, text in logs.items()
+                  if any(int(e) > stopped_at for e in epoch_line.findall(text.split(f"{h}): preempted")[-1]))]
+    assert resumed_in, study.tail()
     first_after = min(t for s, t in logged if s > stopped_at)
     last_before = max(t for s, t in logged if s <= stopped_at)
     assert last_before < first_after
@@ -290,5 +295,5 @@ def test_cancelled_task_hands_its_run_to_the_other_task(
     before = _wait_preempted(study, run_id)
     _wait_done(study)
     _check_outcome(study, preempted=run_id, before=before, case="scancel", task=task)
-    other = study.logs()[f"{name}-{study.job}_{1 - task}.log"]
-    assert f"resuming run {run_id} from its checkpoint in the artifact store" in other, other[-3000:]
+    cancelled = study.logs()[f"{name}-{study.job}_{task}.log"]
+    assert "(restart 1)" not in cancelled, cancelled[-3000:]  # scancel is final: the other task took the run
