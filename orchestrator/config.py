@@ -154,6 +154,17 @@ class EvalConfig(Section):
             raise ValueError("needs at least one N (Recall@N is the protocol's metric)")
         return ns
 
+    @model_validator(mode="after")
+    def _selectable(self) -> EvalConfig:
+        # Checked here, not when the first validation runs (after the MLflow run exists): the loop
+        # keeps the checkpoint with the highest value, so only higher-is-better metrics of the val
+        # split qualify, optionally of one direction (3d2d/...) or one sequence (<sequence>/...).
+        names = [f"recall@{n}" for n in self.recall_at] + ["max_f1", "ap"]
+        if self.select_metric.rsplit("/", 1)[-1] not in names:
+            raise ValueError(f"select_metric {self.select_metric!r} is not a validation metric that picks a "
+                             f"checkpoint (one of {', '.join(names)}, optionally after 3d2d/ or <sequence>/)")
+        return self
+
 
 class RunConfig(Strict):
     preset: PresetName = "tiny"

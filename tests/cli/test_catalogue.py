@@ -351,6 +351,8 @@ VALUE_CASES = [
     Case("study-row-max-minutes-nan", ("study", "run", "cat"), "train.max_minutes: Input should be a finite number",
          _study(STUDY_OK.format(data="{data}", batch=2).replace("b: {model.saliency: false}",
                                                                 "b: {train.max_minutes: .nan}"))),
+    Case("train-select-metric-unknown", ("train", "--data", "{data}", "--set", "eval.select_metric=recall@3"),
+         "select_metric 'recall@3' is not a validation metric"),
     Case("study-run-empty-storage", ("study", "run", "cat", "--storage", ""), "--storage '': empty", _study_ok()),
     Case("study-plan-empty-storage", ("study", "plan", "cat", "--storage", ""), "--storage '': empty", _study_ok()),
 ]

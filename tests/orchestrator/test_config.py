@@ -161,3 +161,14 @@ def test_protocol_defaults_and_their_hashes(preset: str) -> None:
     assert config_hash(cfg) == NEW_DEFAULT_HASHES[preset]
     old_hash, old_values = OLD_HASHES[preset]
     assert config_hash(resolve_config(preset=preset, overrides=old_values)) == old_hash
+
+
+def test_select_metric_must_be_a_validation_metric_that_picks_a_checkpoint() -> None:
+    # caught at validation, not at the first validation of a run that already has an MLflow record
+    with pytest.raises(ConfigError, match=r"eval: select_metric 'recall@3' is not a validation metric"):
+        resolve_config(preset="tiny", overrides={"eval.select_metric": "recall@3"})
+    with pytest.raises(ConfigError, match=r"select_metric 'queries'"):
+        resolve_config(preset="tiny", overrides={"eval.select_metric": "queries"})
+    for ok in ("max_f1", "ap", "3d2d/recall@5", "s_val/recall@1"):
+        assert resolve_config(preset="tiny", overrides={"eval.select_metric": ok}).eval.select_metric == ok
+    assert resolve_config(preset="tiny", overrides={"eval.select_metric": "recall@3", "eval.recall_at": [1, 3]})
