@@ -94,14 +94,33 @@ def show(name: NameArg, set_: SetOpt = None) -> None:
 
 
 @app.command("plan")
-def plan(name: NameArg, storage: StorageOpt = None, workers: WorkersOpt = None, set_: SetOpt = None) -> None:
+def plan(name: NameArg, storage: StorageOpt = None, workers: WorkersOpt = None, set_: SetOpt = None,
+         power: Annotated[bool, typer.Option("--power", help="Also the minimal detectable effect of the design "
+                                             "and the seeds per row for power 0.8 (Holm over the comparisons).")] = False,
+         effect: Annotated[float, typer.Option("--effect", metavar="POINTS", help="The effect --power plans for, in "
+                                               "points of R@1 (default 5).")] = 5.0,
+         seed_sd: Annotated[float | None, typer.Option("--seed-sd", metavar="POINTS", help="Seed-to-seed SD of R@1 "
+                                                       "when the study has no finished runs to estimate it from.")]
+         = None) -> None:
     """Every planned run with its state (done / running / failed / pending) and estimated time."""
     from orchestrator import launch as ln
     from orchestrator import study as st
 
     s = load_checked(name, set_=set_)
+    if power:  # before anything is printed: no seed SD to plan with is one line, exit 2
+        from orchestrator.report.power import study_power_lines
+
+        power_lines = study_power_lines(s, effect=effect, seed_sd=seed_sd)
     entries = ln.plan_study(s, storage=storage)
     stdout_console.print(plan_table(s, entries))
+    if s.spec.seed_rule is not None:
+        from orchestrator.rounds import rounds_lines
+
+        for line in rounds_lines(s):
+            stdout_console.print(line, markup=False, highlight=False)
+    if power:
+        for line in power_lines:
+            stdout_console.print(line, markup=False, highlight=False)
     counts = {k: sum(e.state == k for e in entries) for k in ("done", "running", "failed", "pending")}
     left = st.remaining_seconds(entries, workers=workers or 1)
     eta = "unknown (nothing finished yet)" if left is None else _hms(left)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -188,3 +189,12 @@ def test_recorded_parameter_counts_fill_the_params_column(ws) -> None:
     table = rp.compute_report(study, results=results, n_boot=50)
     assert {r.params for r in table.rows} == {1234567}
     assert "| 1.23 M |" in rp.render(table, fmt="md")
+
+
+def test_cli_plan_power_takes_the_seed_sd_from_the_finished_runs(ws) -> None:
+    root, _ = ws
+    res = run_i2ploc("study", "plan", "store", "--power", "--effect", "10", cwd=root)
+    assert res.code == 0, res.stderr
+    out = " ".join(res.stdout.split())
+    assert "from the study's 4 finished runs (pooled within-row SD of test/recall@1, 2 df)" in out
+    assert re.search(r"attn: 2 seeds per row as planned -> minimal detectable effect [0-9.]+ points", out)
