@@ -137,3 +137,20 @@ def test_first_session_runs_top_to_bottom(tmp_path: Path) -> None:
         if argv[0] == "report":
             assert "Attn+Euc+Hyp" in res.stdout
     assert "tuned" in (project / "studies" / "demo.yaml").read_text()  # tune best --write-row wrote its row
+
+
+def test_data_synth_defaults_stamp_the_demo_world() -> None:
+    """`data synth --out data/demo` with its defaults makes the world `i2ploc demo` would, and stamps it
+    so: a later `i2ploc demo` reuses the README's folder instead of refusing it as another world."""
+    from orchestrator.cli import data as data_cli
+    from orchestrator.cli.common import world_stamp
+    from orchestrator.cli.demo import _world_stamp
+    from orchestrator.data.layout import WorldLayout
+
+    params = {p.name: p.default for p in cli_main.command().commands["data"].commands["synth"].params}
+    layout = WorldLayout(sequences=params["sequences"], frames=params["frames"], eval_frames=params["eval_frames"],
+                         eval_sequences=params["eval_sequences"], train_spacing=params["train_spacing"])
+    stamp = world_stamp(preset=str(params["preset"].value), seed=params["seed"], layout=layout.synth_kwargs(),
+                        panorama=str(params["panorama"].value))
+    assert stamp == _world_stamp()
+    assert data_cli.WORLD_STAMP == "demo-world.json"  # the name the first demo version wrote
