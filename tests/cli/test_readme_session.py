@@ -132,6 +132,8 @@ def test_first_session_runs_top_to_bottom(tmp_path: Path) -> None:
         res = subprocess.run([str(ENTRY_POINT), *argv], cwd=project, env=env, capture_output=True, text=True,
                              timeout=900, stdin=subprocess.DEVNULL)
         assert res.returncode == 0, (argv, res.stderr[-3000:])
+        if argv[:2] == ["data", "synth"]:  # stamped with the world's parameters (what `i2ploc demo` compares)
+            assert (project / argv[argv.index("--out") + 1] / "demo-world.json").is_file()
         if argv[:2] == ["study", "run"]:
             assert "6/6 runs finished" in res.stdout, res.stdout
         if argv[0] == "report":
