@@ -11,11 +11,15 @@ from typing import Any
 
 from torch import Tensor, nn
 
+from models.ae_spherical import ae_spherical_towers
+from models.cattaneo import cattaneo_towers
 from models.config import ModelConfig
 from models.image_tower import ImageTower
+from models.lip_loc import lip_loc_towers
 from models.point_tower import PointTower
 from models.saliency import TowerOutput
 from models.transformer import ScoreMode
+from models.vxp import vxp_towers
 
 log = logging.getLogger(__name__)
 
@@ -118,19 +122,29 @@ def build_model(cfg: ModelConfig, *, pretrained: Mapping[str, Tensor] | None = N
 def _build_baseline(cfg: ModelConfig, state: Mapping[str, Tensor] | None) -> SaliencyI2PLoc:
     """AE-Spherical / LIP-Loc towers (METHOD.md section 8) in the same container and interface."""
     if cfg.family == "ae_spherical":
-        from models.ae_spherical import ae_spherical_towers
-
         image_tower, point_tower = ae_spherical_towers(
             image_size=cfg.image_size, image_widths=cfg.ae_image_widths, point_widths=cfg.ae_point_widths,
             stn_widths=cfg.ae_stn_widths, clusters=cfg.clusters, out_dim=cfg.descriptor_dim)
         loaded = (image_tower,)  # a torchvision ResNet-18 into the SphereResNet
-    else:
-        from models.lip_loc import lip_loc_towers
-
+    elif cfg.family == "lip_loc":
         image_tower, point_tower = lip_loc_towers(
             encoder=cfg.lip_encoder, image_size=cfg.image_size, patch_size=cfg.patch_size, dim=cfg.image_dim,
             depth=cfg.image_depth, heads=cfg.image_heads, mlp_ratio=cfg.mlp_ratio, out_dim=cfg.descriptor_dim)
         loaded = (image_tower, point_tower)  # LIP-Loc starts both encoders from the same weights
+    elif cfg.family == "cattaneo":
+        image_tower, point_tower = cattaneo_towers(
+            image_size=cfg.image_size, vgg_widths=cfg.cattaneo_vgg_widths, voxel_size=cfg.cattaneo_voxel_size,
+            point_range=cfg.cattaneo_range, max_points=cfg.cattaneo_max_points, max_voxels=cfg.cattaneo_max_voxels,
+            vfe_widths=cfg.cattaneo_vfe_widths, sparse_widths=cfg.cattaneo_sparse_widths,
+            aspp_dim=cfg.cattaneo_aspp_dim, clusters=cfg.cattaneo_clusters, out_dim=cfg.descriptor_dim)
+        loaded = (image_tower,)  # a torchvision VGG16 into the teacher
+    else:
+        image_tower, point_tower = vxp_towers(
+            image_size=cfg.image_size, patch_size=cfg.patch_size, dim=cfg.image_dim, depth=cfg.image_depth,
+            heads=cfg.image_heads, mlp_ratio=cfg.mlp_ratio, voxel_size=cfg.vxp_voxel_size, point_range=cfg.vxp_range,
+            max_points=cfg.vxp_max_points, max_voxels=cfg.vxp_max_voxels, vfe_widths=cfg.vxp_vfe_widths,
+            sparse_widths=cfg.vxp_sparse_widths, out_dim=cfg.descriptor_dim, intrinsics=cfg.vxp_intrinsics)
+        loaded = (image_tower,)  # a timm ViT (DINO ViT-S/8) into the teacher
     model = SaliencyI2PLoc(image_tower=image_tower, point_tower=point_tower, point_tokens=cfg.point_tokens,
                            group_size=cfg.group_size)
     if state is not None:

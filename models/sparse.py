@@ -83,7 +83,10 @@ def strided_sites(coords: Tensor, shape: tuple[int, int, int], *, kernel: tuple[
         ok &= (o < torch.tensor(out_shape, device=coords.device)).all(1)
         cands.append(torch.cat([coords[ok, :1], o[ok]], dim=1))
     sites = torch.cat(cands) if cands else coords.new_zeros(0, 4)
-    return torch.unique(sites, dim=0)  # sorted: a deterministic order of the outputs
+    # unique by linear key (a 1-D unique is far cheaper than unique(dim=0)); sorted, so deterministic
+    keys = torch.unique(_keys(sites, out_shape))
+    z, y, x = out_shape
+    return torch.stack([keys // (z * y * x), (keys // (y * x)) % z, (keys // x) % y, keys % x], dim=1)
 
 
 class _SparseConvBase(nn.Module):
@@ -99,21 +102,28 @@ class _SparseConvBase(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
 
     def _apply_taps(self, x: SparseVoxels, out_coords: Tensor, out_shape: tuple[int, int, int]) -> Tensor:
-        in_keys = _keys(x.coords, x.shape)
-        sorted_keys, order = torch.sort(in_keys)
+        pairs = self._pairs(x, out_coords)
         out = x.features.new_zeros(len(out_coords), self.out_channels)
-        dev = x.coords.device
-        stride, pad = torch.tensor(self.stride, device=dev), torch.tensor(self.padding, device=dev)
-        limit = torch.tensor(x.shape, device=dev)
-        for t, tap in enumerate(itertools.product(*(range(k) for k in self.kernel))):
-            src = out_coords[:, 1:] * stride - pad + torch.tensor(tap, device=dev)
-            inside = ((src >= 0) & (src < limit)).all(1)
-            query = _keys(torch.cat([out_coords[:, :1], src.clamp_min(0)], dim=1), x.shape)
-            found, rows = _lookup(sorted_keys, order, query)
-            hit = (found & inside).nonzero().squeeze(1)
-            if len(hit):
-                out = out.index_add(0, hit, x.features[rows[hit]] @ self.weight[t])
+        for t, (rows, outs) in pairs.items():
+            out = out.index_add(0, outs, x.features[rows] @ self.weight[t])
         return out
+
+    def _pairs(self, x: SparseVoxels, out_coords: Tensor) -> dict[int, tuple[Tensor, Tensor]]:
+        """{tap: (input rows, output rows)} of every (input, output) pair the tap connects."""
+        dev = x.coords.device
+        sorted_keys, order = torch.sort(_keys(x.coords, x.shape))
+        taps = torch.tensor(list(itertools.product(*(range(k) for k in self.kernel))), device=dev)  # (T, 3)
+        stride, pad = torch.tensor(self.stride, device=dev), torch.tensor(self.padding, device=dev)
+        src = (out_coords[None, :, 1:] * stride - pad) + taps[:, None, :]  # (T, M, 3)
+        inside = ((src >= 0) & (src < torch.tensor(x.shape, device=dev))).all(-1)  # (T, M)
+        batch = out_coords[None, :, :1].expand(len(taps), -1, -1)
+        query = _keys(torch.cat([batch, src.clamp_min(0)], dim=-1).reshape(-1, 4), x.shape)
+        found, rows = _lookup(sorted_keys, order, query)
+        hit = (found & inside.reshape(-1)).nonzero().squeeze(1)  # flat (tap, output) indices, tap-major
+        tap_of, out_of = hit // len(out_coords), hit % len(out_coords)
+        counts = torch.bincount(tap_of, minlength=len(taps)).tolist()
+        return {t: (r, o) for t, (r, o, n) in enumerate(zip(rows[hit].split(counts), out_of.split(counts), counts,
+                                                              strict=True)) if n}
 
     def dense_weight(self) -> Tensor:
         """The (C_out, C_in, kz, ky, kx) weight of the equivalent nn.Conv3d."""

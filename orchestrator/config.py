@@ -24,7 +24,17 @@ from pydantic import (
     model_validator,
 )
 
-from models.config import LOSS_PRESETS, MODEL_PRESETS, LossConfig, ModelConfig
+from models.config import (
+    DEFAULT_FAMILY,
+    LOSS_PRESETS,
+    MODEL_PRESETS,
+    AnyModelConfig,
+    LossConfig,
+    ModelConfig,
+    ModelKeys,
+    family_keys,
+    hash_view,
+)
 from orchestrator.errors import ConfigError
 from orchestrator.schema import Strict
 from orchestrator.schema import format_validation_error as _format
@@ -169,7 +179,7 @@ class EvalConfig(Section):
 class RunConfig(Strict):
     preset: PresetName = "tiny"
     data: DataConfig = DataConfig()
-    model: ModelConfig = ModelConfig()
+    model: AnyModelConfig = ModelConfig()  # one config class per model.family (models/config.py)
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
@@ -224,13 +234,16 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
 }
 
 
-def preset_dict(preset: str) -> dict[str, Any]:
-    """The nested dict of a preset's values (only what differs from the field defaults)."""
+def preset_dict(preset: str, *, family: str = DEFAULT_FAMILY) -> dict[str, Any]:
+    """The nested dict of a preset's values (only what differs from the field defaults); its model
+    keys are those the family reads (a preset sizes every family)."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}{suggest(preset, PRESETS)}; choose one of {', '.join(PRESETS)}")
     out = copy.deepcopy(_RUN_PRESETS[preset])
     out["preset"] = preset
-    out["model"] = {**copy.deepcopy(MODEL_PRESETS[preset]), **out.get("model", {})}
+    keys = set(family_keys(family))
+    model = {k: v for k, v in MODEL_PRESETS[preset].items() if k in keys}
+    out["model"] = {**copy.deepcopy(model), **out.get("model", {})}
     out["loss"] = {**copy.deepcopy(LOSS_PRESETS[preset]), **out.get("loss", {})}
     return out
 
@@ -242,12 +255,15 @@ def resolve_config(
 
     `source` names where the overrides came from (a study file row, `--set`) in error messages.
     """
-    tree = _with_overrides(preset_dict(preset), overrides, source=source)
+    family = (overrides or {}).get("model.family", DEFAULT_FAMILY)
+    family = family if isinstance(family, str) else DEFAULT_FAMILY  # a wrong type: the validation names it
+    tree = _with_overrides(preset_dict(preset, family=family), overrides, source=source)
     train = tree.get("train")
     recipe = train.get("recipe") if isinstance(train, dict) else None
     if isinstance(recipe, str) and recipe in TRAIN_RECIPES:  # an unknown name: the validation names it
         # preset, then the recipe, then every explicit key (a row's own values win over the recipe's)
-        tree = _with_overrides(_with_overrides(preset_dict(preset), TRAIN_RECIPES[recipe], source=source),
+        tree = _with_overrides(_with_overrides(preset_dict(preset, family=family), TRAIN_RECIPES[recipe],
+                                               source=source),
                                overrides, source=source)
     return validate_tree(tree, source=source)
 
@@ -281,7 +297,9 @@ def set_dotted(tree: dict[str, Any], dotted: str, value: Any, *, source: str) ->
         if depth == len(parts) - 1:
             node[key] = value
             return
-        annotation = fields[key].annotation
+        # the model section is a union by family: its keys are checked against every family's here,
+        # against the chosen family's when the tree is validated
+        annotation = ModelKeys if (model is RunConfig and key == "model") else fields[key].annotation
         if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
             raise ConfigError(f"{source}: {'.'.join(parts[: depth + 1])!r} is a value, not a section (in {dotted!r})")
         model = annotation
@@ -324,10 +342,11 @@ _SECTION_MODELS: dict[str, type[BaseModel]] = {"train": TrainConfig, "model": Mo
 def config_hash(cfg: RunConfig) -> str:
     """Stable 12-hex-digit identity of a resolved config (canonical JSON, sorted keys)."""
     dumped = cfg.model_dump(mode="json")
+    dumped["model"] = hash_view(cfg.model, preset=cfg.preset)  # the split by family moves no hash
     for section, keys in _LATE_KEYS.items():
         fields = _SECTION_MODELS[section].model_fields
         for key in keys:
-            if dumped[section][key] == fields[key].default:
+            if key in dumped[section] and dumped[section][key] == fields[key].default:
                 del dumped[section][key]
     blob = json.dumps(dumped, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:12]

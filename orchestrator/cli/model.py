@@ -38,6 +38,13 @@ def module_labels(model: ModelConfig) -> dict[str, str]:
             encoder = _LIP_ENCODERS[model.lip_encoder]
         return {"image_encoder": f"image {encoder}", "image_aggregator": "image projection head",
                 "point_encoder": f"point range-image {encoder}", "point_aggregator": "point projection head"}
+    if model.family == "cattaneo":
+        return {"image_encoder": "image VGG16 to conv5_3 (teacher)", "image_aggregator": "image GeM + Linear",
+                "point_encoder": "point voxel encoder + sparse 3-D net + ASPP (student)",
+                "point_aggregator": "point NetVLAD + Linear + BN"}
+    if model.family == "vxp":
+        return {"image_encoder": "image ViT (DINO ViT-S/8 layout, teacher)", "image_aggregator": "image GeM + Linear",
+                "point_encoder": "point voxel encoder + sparse 3-D net (student)", "point_aggregator": "point GeM + Linear"}
     return dict(_SALIENCY_LABELS)
 
 

@@ -12,7 +12,7 @@ import torchvision
 
 from models.ae_spherical import SphereResNet, ae_spherical_towers
 from models.baseline_losses import AETripletLoss, ClipSoftLoss, ae_triplet_loss, clip_soft_loss, triplet_term
-from models.config import MODEL_PRESETS, LossConfig, ModelConfig
+from models.config import LossConfig, preset_model
 from models.i2ploc import SaliencyI2PLoc, build_model, model_summary
 from models.image_tower import CheckpointError
 from models.lip_loc import lip_loc_towers
@@ -303,7 +303,7 @@ def test_lip_loc_trains_with_the_soft_clip_loss() -> None:
 def test_family_switch_builds_each_family_at_every_preset_with_its_interface() -> None:
     for preset in ("tiny", "small"):
         for family, extra in (("ae_spherical", {}), ("lip_loc", {"image_size": (64, 64)})):
-            cfg = ModelConfig(**{**MODEL_PRESETS[preset], "family": family, "group_size": 1, **extra})
+            cfg = preset_model(preset, family, group_size=1, **extra)
             torch.manual_seed(0)
             model = build_model(cfg).eval()
             summary = model_summary(model)
@@ -316,7 +316,7 @@ def test_family_switch_builds_each_family_at_every_preset_with_its_interface() -
 
 
 def test_paper_preset_parameter_counts_through_the_config() -> None:
-    model = build_model(ModelConfig(**{**MODEL_PRESETS["paper"], "family": "ae_spherical"}))
+    model = build_model(preset_model("paper", "ae_spherical"))
     towers = model_summary(model)["towers"]
     assert towers["image"]["trainable"] == 19_696_512  # 0.34 % below the published 19.763 M
     assert towers["point"]["trainable"] == 20_041_289  # the published 20.041 M
@@ -324,21 +324,20 @@ def test_paper_preset_parameter_counts_through_the_config() -> None:
 
 def test_ae_spherical_config_rejects_an_image_size_off_its_output_stride() -> None:
     with pytest.raises(ValueError, match="multiple of 32"):
-        ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "ae_spherical", "image_size": (48, 96)})
+        preset_model("tiny", "ae_spherical", image_size=(48, 96))
 
 
 def test_pretrained_goes_to_the_family_encoders(tmp_path) -> None:
     path = tmp_path / "r18.pt"
     torch.save(timm.create_model("resnet18", pretrained=False).state_dict(), path)
-    cfg = ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "lip_loc", "image_size": (32, 32),
-                         "pretrained": str(path)})
+    cfg = preset_model("tiny", "lip_loc", image_size=(32, 32), pretrained=str(path))
     model = weights.build_model(cfg)
     ref = torch.load(path, weights_only=True)["conv1.weight"]
     for tower in (model.image_tower, model.point_tower):
         torch.testing.assert_close(tower.backbone.conv1.weight, ref)
     # a ResNet-18 is not a SphereResNet of the tiny widths: strict loading names the problem
     with pytest.raises(CheckpointError, match="wrong shapes"):
-        weights.build_model(ModelConfig(**{**MODEL_PRESETS["tiny"], "family": "ae_spherical", "pretrained": str(path)}))
+        weights.build_model(preset_model("tiny", "ae_spherical", pretrained=str(path)))
 
 
 def test_loss_kind_and_triplet_fields_switch_the_loss() -> None:

@@ -7,7 +7,7 @@ import pytest
 import timm
 import torch
 
-from models.config import MODEL_PRESETS, ModelConfig
+from models.config import MODEL_PRESETS, ModelConfig, ModelKeys, preset_model
 from models.i2ploc import SaliencyI2PLoc, build_model, model_summary
 from models.saliency import TowerOutput, saliency_weights
 from models.transformer import code_proxy_scores
@@ -18,7 +18,7 @@ TINY = MODEL_PRESETS["tiny"]
 
 
 def _tiny(**kw: Any) -> ModelConfig:
-    return ModelConfig(**{**TINY, **kw})
+    return preset_model("tiny", kw.pop("family", "saliencyi2ploc"), **kw)
 
 
 def _inputs(cfg: ModelConfig, model: SaliencyI2PLoc, *, batch: int = 2) -> tuple[torch.Tensor, ...]:
@@ -161,6 +161,8 @@ def tiny_vit_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> str:
     return str(path)
 
 
+_CAT = {"family": "cattaneo", "group_size": 1}
+_VXP = {"family": "vxp", "group_size": 1}
 # field -> (base overrides on the tiny preset, the changed value)
 SWITCHES: dict[str, tuple[dict[str, Any], Any]] = {
     "image_size": ({}, (32, 64)),
@@ -200,14 +202,32 @@ SWITCHES: dict[str, tuple[dict[str, Any], Any]] = {
     "ae_point_widths": ({"family": "ae_spherical"}, (16, 16, 16, 32, 64)),
     "ae_stn_widths": ({"family": "ae_spherical"}, (16, 32, 64, 64, 32)),
     "lip_encoder": ({"family": "lip_loc", "image_size": (32, 32)}, "vit"),
+    # KITTI Tab. 3's voxel families (models/cattaneo.py, models/vxp.py; tests/models/test_voxel_families.py)
+    "cattaneo_vgg_widths": (_CAT, (8, 16, 32, 64, 32)),
+    "cattaneo_voxel_size": (_CAT, 1.25),
+    "cattaneo_range": (_CAT, (0.0, -20.0, -20.0, 50.0, 20.0, 20.0)),
+    # coarse voxels and every point of the cloud: voxels hold several points, so a cap of 1 drops some
+    "cattaneo_max_points": ({**_CAT, "point_tokens": 256}, 1),
+    "cattaneo_max_voxels": (_CAT, 10),
+    "cattaneo_vfe_widths": (_CAT, (8, 16)),
+    "cattaneo_sparse_widths": (_CAT, (8, 8, 8)),
+    "cattaneo_aspp_dim": (_CAT, 16),
+    "cattaneo_clusters": (_CAT, 4),
+    "vxp_voxel_size": (_VXP, (3.0, 3.0, 2.0)),
+    "vxp_range": (_VXP, (0.0, -20.0, -4.0, 40.0, 20.0, 18.0)),
+    "vxp_max_points": ({**_VXP, "point_tokens": 256}, 1),
+    "vxp_max_voxels": (_VXP, 10),
+    "vxp_vfe_widths": (_VXP, (8, 8, 16)),
+    "vxp_sparse_widths": (_VXP, (8, 8, 8, 16, 16)),
+    "vxp_intrinsics": (_VXP, (0.3, 0.6, 0.5, 0.4)),
 }
 
 
 def test_every_model_field_has_a_switch_case() -> None:
-    assert set(SWITCHES) == set(ModelConfig.model_fields)
+    assert set(SWITCHES) == set(ModelKeys.model_fields)  # every family's keys
 
 
-@functools.lru_cache(maxsize=4)  # the base configs repeat across cases; outputs are only read
+@functools.lru_cache(maxsize=8)  # the base configs repeat across cases; outputs are only read
 def _fingerprint(cfg: ModelConfig) -> dict[str, Any]:
     torch.manual_seed(0)
     model = weights.build_model(cfg)  # reads `pretrained` (the one case that sets it)
@@ -241,7 +261,9 @@ def _tensors_differ(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return False
 
 
-@pytest.mark.parametrize("field", list(SWITCHES))
+# the voxel families build and run slower (a sparse convolution per layer in Python): slow cases
+@pytest.mark.parametrize("field", [pytest.param(f, marks=pytest.mark.slow) if f.startswith(("cattaneo_", "vxp_"))
+                                   else f for f in SWITCHES])
 def test_switch_changes_the_model(field: str, tiny_vit_checkpoint: str) -> None:
     base_kw, value = SWITCHES[field]
     if value == "CHECKPOINT":
