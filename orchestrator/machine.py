@@ -69,12 +69,27 @@ def gpu_supports_bf16() -> bool | None:
         return None
 
 
-def resolved_precision(setting: str) -> str | None:
-    """What a config's `train.precision` trains in on this machine's default device (a GPU if any,
-    else the CPU); None when that cannot be told (then any recorded precision is accepted)."""
+def device_kind(device_tag: str | None) -> str | None:
+    """"cuda" / "cpu" from a run's device tag ("cuda:0 (NVIDIA H100 ...)", "cpu (AMD EPYC ...)"); None if unknown."""
+    tag = (device_tag or "").strip().lower()
+    for kind in ("cuda", "cpu"):
+        if tag.startswith(kind):
+            return kind
+    return None
+
+
+def resolved_precision(setting: str, *, device: str | None = None) -> str | None:
+    """What a config's `train.precision` trains in here on a device of kind `device` ("cpu" /
+    "cuda"; None: this machine's default, a GPU if any, else the CPU); None when that cannot be
+    told, e.g. a GPU asked about on a machine without one (then any recorded precision is accepted).
+
+    The kind is the one a run recorded, so a run on the CPU of a GPU machine (`--devices cpu`) is
+    judged by this CPU, and a report on a login node without GPUs accepts what the GPU runs recorded.
+    """
     if setting != "auto":
         return setting
-    if visible_gpus():
-        bf16 = gpu_supports_bf16()
+    gpu = device == "cuda" or (device is None and visible_gpus() > 0)
+    if gpu:
+        bf16 = gpu_supports_bf16() if visible_gpus() else None
         return None if bf16 is None else ("bf16" if bf16 else "fp32")
     return "bf16" if cpu_has_native_bf16() else "fp32"

@@ -20,7 +20,7 @@ import yaml
 
 from orchestrator import tags as T
 from orchestrator.config import DataConfig
-from orchestrator.machine import resolved_precision
+from orchestrator.machine import device_kind, resolved_precision
 
 SPLIT_FILE = "dataset.yaml"
 INDEX_FILE = "index.csv"
@@ -79,11 +79,12 @@ class CurrentDigests:
     re-prepared in place - marks a run as trained on other data, and it runs again.
 
     Precision: the precision a run recorded (tag `i2ploc.precision`) equals what its config's
-    `train.precision` resolves to here (orchestrator.machine: `auto` is bf16 on a CPU with native
-    bf16 units or a bf16 GPU, fp32 elsewhere), so a bf16 run never counts as done for a config
-    that trains in fp32 here, and a report never pools the two under one hash. A run without the
-    tag (recorded before it existed), a hash not in `precisions`, or a machine that cannot tell,
-    counts as what it was tagged: it passes.
+    `train.precision` resolves to here on the kind of device the run recorded (orchestrator.machine:
+    `auto` is bf16 on a CPU with native bf16 units or a bf16 GPU, fp32 elsewhere), so a bf16 run
+    never counts as done for a config that trains in fp32 here, and a report never pools the two
+    under one hash. A run without the tag (recorded before it existed), a hash not in `precisions`,
+    or a machine that cannot tell (a GPU run judged on a machine without GPUs), counts as what it
+    was tagged: it passes.
     """
 
     def __init__(self, paths: Mapping[str, str | Path] | None = None, *,
@@ -91,7 +92,7 @@ class CurrentDigests:
         self.paths = dict(paths or {})  # config hash -> the data folder its config names
         self.precisions = dict(precisions or {})  # config hash -> its config's train.precision
         self._by_path: dict[Path, str | None] = {}
-        self._resolved: dict[str, str | None] = {}
+        self._resolved: dict[tuple[str, str | None], str | None] = {}
 
     @classmethod
     def for_runs(cls, runs: Iterable[Any]) -> CurrentDigests:
@@ -109,14 +110,16 @@ class CurrentDigests:
                 self._by_path[root] = None
         return self._by_path[root]
 
-    def expected_precision(self, config_hash: str) -> str | None:
-        """What the config of `config_hash` trains in here; None when unknown."""
+    def expected_precision(self, config_hash: str, *, device: str | None = None) -> str | None:
+        """What the config of `config_hash` trains in here on a `device` kind ("cpu" / "cuda", None:
+        this machine's default); None when unknown."""
         setting = self.precisions.get(config_hash)
         if setting is None:
             return None
-        if setting not in self._resolved:
-            self._resolved[setting] = resolved_precision(setting)
-        return self._resolved[setting]
+        key = (setting, device)
+        if key not in self._resolved:
+            self._resolved[key] = resolved_precision(setting, device=device)
+        return self._resolved[key]
 
     def same_data(self, run: Any) -> bool:
         """Whether a tracked run (its config-hash tag, `data_digest`) trained on its folder's data as it is now."""
@@ -127,7 +130,7 @@ class CurrentDigests:
     def same_precision(self, run: Any) -> bool:
         """Whether a tracked run trained in the precision its config resolves to here (untagged: yes)."""
         recorded = run.tags.get(T.PRECISION)
-        expected = self.expected_precision(run.tags.get(T.CONFIG_HASH, ""))
+        expected = self.expected_precision(run.tags.get(T.CONFIG_HASH, ""), device=device_kind(run.tags.get(T.DEVICE)))
         return not recorded or expected is None or recorded == expected
 
     def current_run(self, run: Any) -> bool:

@@ -15,21 +15,21 @@ from orchestrator import tags as T
 from orchestrator.data.lineage import CurrentDigests
 
 
-def _run(h: str, precision: str | None) -> SimpleNamespace:
-    tags = {T.CONFIG_HASH: h, **({T.PRECISION: precision} if precision else {})}
+def _run(h: str, precision: str | None, device: str = "cpu (AMD EPYC)") -> SimpleNamespace:
+    tags = {T.CONFIG_HASH: h, T.DEVICE: device, **({T.PRECISION: precision} if precision else {})}
     return SimpleNamespace(tags=tags, data_digest=None)
 
 
 def test_a_run_counts_only_in_the_precision_its_config_trains_in_here(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr("orchestrator.data.lineage.resolved_precision",
-                        lambda setting: "bf16" if setting == "auto" else setting)  # an AMX machine
+                        lambda setting, device=None: "bf16" if setting == "auto" else setting)  # an AMX CPU
     runs = CurrentDigests({}, precisions={"f": "fp32", "b": "bf16", "a": "auto"})
     assert runs.current_run(_run("f", "fp32")) and not runs.current_run(_run("f", "bf16"))
     assert runs.current_run(_run("b", "bf16")) and not runs.current_run(_run("b", "fp32"))
     assert runs.current_run(_run("a", "bf16")) and not runs.current_run(_run("a", "fp32"))
     assert runs.current_run(_run("f", None))  # recorded before the tag existed: as it was tagged
     assert runs.current_run(_run("other", "bf16"))  # a hash the study does not plan
-    monkeypatch.setattr("orchestrator.data.lineage.resolved_precision", lambda setting: None)
+    monkeypatch.setattr("orchestrator.data.lineage.resolved_precision", lambda setting, device=None: None)
     assert CurrentDigests({}, precisions={"a": "auto"}).current_run(_run("a", "fp32"))  # cannot tell: passes
 
 
@@ -58,6 +58,28 @@ def test_auto_on_this_cpu_is_what_a_run_here_resolves(monkeypatch: pytest.Monkey
     for flag, expected in ((True, "bf16"), (False, "fp32")):
         monkeypatch.setattr(machine, "cpu_has_native_bf16", lambda flag=flag: flag)
         assert machine.resolved_precision("auto") == expected
+
+
+def test_auto_is_judged_on_the_kind_of_device_the_run_recorded(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert machine.device_kind("cuda:0 (NVIDIA H100 80GB HBM3)") == "cuda"
+    assert machine.device_kind("cpu (AMD EPYC)") == "cpu" and machine.device_kind("cpu") == "cpu"
+    assert machine.device_kind(None) is None and machine.device_kind("mps") is None
+    runs = CurrentDigests({}, precisions={"a": "auto"})
+    # a machine without GPUs (a login node reading a cluster's store): a GPU run cannot be judged here
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    monkeypatch.setattr(machine, "cpu_has_native_bf16", lambda: False)
+    assert machine.resolved_precision("auto", device="cuda") is None
+    assert runs.current_run(_run("a", "bf16", device="cuda:0 (NVIDIA H100)"))
+    assert not runs.current_run(_run("a", "bf16", device="cpu (AMD EPYC)"))  # this CPU trains it in fp32
+    # a GPU machine whose GPU takes bf16: its GPU runs by the GPU, its `--devices cpu` runs by its CPU
+    monkeypatch.setattr(machine, "visible_gpus", lambda: 1)
+    monkeypatch.setattr(machine, "gpu_supports_bf16", lambda: True)
+    runs = CurrentDigests({}, precisions={"a": "auto"})
+    assert runs.current_run(_run("a", "bf16", device="cuda:0 (NVIDIA H100)"))
+    assert not runs.current_run(_run("a", "fp32", device="cuda:0 (NVIDIA H100)"))
+    assert runs.current_run(_run("a", "fp32", device="cpu (AMD EPYC)"))
+    assert not runs.current_run(_run("a", "bf16", device="cpu (AMD EPYC)"))
+    assert machine.resolved_precision("auto") == "bf16"  # no device recorded: this machine's default, the GPU
 
 
 STUDY = """\
