@@ -112,7 +112,7 @@ def client(uri: str | None = None) -> MlflowClient:
 # once complete: the store's name either does not exist or names a whole store.
 
 PROBE_TIMEOUT_S = 5.0  # a tracking server that does not accept a connection within this is "unreachable"
-_CREATING = ".creating-"  # temporary stores: .<db name>.creating-<pid>
+_CREATING = ".creating-"  # temporary stores: .<db name>.creating-<host>-<pid>
 
 
 def check_reachable(uri: str, *, timeout_s: float = PROBE_TIMEOUT_S) -> None:
@@ -237,7 +237,7 @@ def _create_store(db: Path, *, replace: bool = False) -> None:
     from mlflow.store.db.utils import _initialize_tables
 
     db.parent.mkdir(parents=True, exist_ok=True)
-    tmp = db.with_name(f".{db.name}{_CREATING}{os.getpid()}")
+    tmp = db.with_name(f".{db.name}{_CREATING}{_host()}-{os.getpid()}")
     _remove_temp(tmp)
     log.info("creating the tracking store %s (MLflow's schema, once)", db)
     engine = sqlalchemy.create_engine(f"{SQLITE_PREFIX}{tmp}")
@@ -269,13 +269,19 @@ def _remove_temp(tmp: Path) -> None:
 
 
 def _remove_stale_stores(db: Path) -> None:
-    """Temporary stores of killed processes (their pid gone) are removed: they were never the store."""
+    """Temporary stores of killed processes of this host (their pid gone) are removed: they were never the
+    store. Another host's (a shared folder) are left alone: its pids mean nothing here."""
     if not db.parent.is_dir():
         return
-    for tmp in db.parent.glob(f".{db.name}{_CREATING}*"):
-        pid = tmp.name.rpartition(_CREATING)[2].removesuffix("-journal")
+    for tmp in db.parent.glob(f".{db.name}{_CREATING}{_host()}-*"):
+        pid = tmp.name.rpartition("-")[2] if not tmp.name.endswith("-journal") else \
+            tmp.name.removesuffix("-journal").rpartition("-")[2]
         if pid.isdigit() and not _alive(int(pid)):
             tmp.unlink(missing_ok=True)
+
+
+def _host() -> str:
+    return "".join(c if c.isalnum() else "_" for c in platform.node()) or "host"
 
 
 def _alive(pid: int) -> bool:
