@@ -129,19 +129,20 @@ def check_storage(url: str | None) -> str:
     parts = urlsplit(url)
     if not parts.hostname or not parts.path.strip("/"):
         raise SlurmError(f"--storage {redact(url)}: expected postgresql://user[:password]@host[:port]/database")
-    if parts.hostname in ("localhost", "127.0.0.1", "::1"):
-        log.warning("--storage %s names this machine by a loopback address: tasks on other nodes cannot reach "
-                    "it (fine on a single-node cluster)", redact(url))
     return url
 
 
-def warn_tracking(uri: str) -> None:
-    """A local tracking store (SQLite, a file folder) works on a single-node cluster or a shared
-    filesystem only: warned about, not refused (a one-node cluster is a real set-up)."""
-    if not is_remote(uri):
+def warn_reach(spec: SubmitSpec) -> None:
+    """What only a single-node cluster (or a shared filesystem) can use: warned about, not refused
+    (a one-node cluster is a real set-up). A local tracking store (SQLite, a file folder); a queue
+    on a loopback address."""
+    if not is_remote(spec.tracking_uri):
         log.warning("MLFLOW_TRACKING_URI is a local store (%s): tasks on other nodes reach it only through a "
                     "shared filesystem; for a cluster start `mlflow server` and export "
-                    "MLFLOW_TRACKING_URI=http://HOST:PORT", uri)
+                    "MLFLOW_TRACKING_URI=http://HOST:PORT", spec.tracking_uri)
+    if urlsplit(spec.storage).hostname in ("localhost", "127.0.0.1", "::1"):
+        log.warning("--storage %s names this machine by a loopback address: tasks on other nodes cannot reach "
+                    "it (fine on a single-node cluster)", redact(spec.storage))
 
 
 def time_limit_s(text: str) -> int | None:
@@ -289,12 +290,14 @@ def submit(spec: SubmitSpec, *, dry_run: bool = False) -> Submitted:
     """Write the script and hand it to `sbatch --parsable` (dry_run: only render it); SlurmError
     when sbatch is missing or refuses it (its own first line)."""
     text = render_script(spec)
-    sbatch = None if dry_run else shutil.which("sbatch")
-    if not dry_run and sbatch is None:
-        raise SlurmError("sbatch not found: run study submit on a Slurm login node (or --dry-run to see the script)")
-    warn_tracking(spec.tracking_uri)  # only for a submission that is otherwise fine
-    if dry_run:  # a dry run writes nothing
+    if dry_run:  # a dry run writes nothing (and connects to nothing)
+        warn_reach(spec)
         return Submitted(job_id=None, script=text, script_path=None)
+    prepare_storage(spec)
+    sbatch = shutil.which("sbatch")
+    if sbatch is None:
+        raise SlurmError("sbatch not found: run study submit on a Slurm login node (or --dry-run to see the script)")
+    warn_reach(spec)  # only for a submission that is otherwise fine
     path = write_script(spec, text=text)
     try:
         proc = subprocess.run([sbatch, "--parsable", str(path)], capture_output=True, text=True, timeout=120)
@@ -307,6 +310,16 @@ def submit(spec: SubmitSpec, *, dry_run: bool = False) -> Submitted:
     if not job_id.isdigit():
         raise SlurmError(f"sbatch printed no job id ({proc.stdout.strip()!r}); script at {path}")
     return Submitted(job_id=job_id, script=text, script_path=path)
+
+
+def prepare_storage(spec: SubmitSpec) -> None:
+    """Open the queue storage once before any task starts: a URL the login node cannot reach fails
+    here on one line (StorageError), not in every task's log; and the queue's schema and tables
+    exist before the tasks start together (PostgreSQL lets concurrent CREATE TABLE IF NOT EXISTS
+    of one fresh database fail with a duplicate-key error)."""
+    from orchestrator.storage import open_storage  # optuna, sqlalchemy: only for a real submission
+
+    open_storage(spec.storage, study=spec.study_name)
 
 
 def follow_hints(spec: SubmitSpec, job_id: str) -> list[str]:

@@ -148,6 +148,11 @@ stop_one() {  # stop_one NAME PIDFILE
 stop() {
     if alive "$DIR/slurmctld.pid" && [ -f "$CONF" ]; then  # jobs first, while slurmd can still end them
         SLURM_CONF=$CONF scancel --full --quiet --user=root 2>/dev/null || true
+        # slurmd sends SIGKILL KillWait (30 s) after SIGTERM: wait for that, or the jobs outlive it
+        for _ in $(seq 1 90); do
+            [ -z "$(SLURM_CONF=$CONF squeue -h -o %i 2>/dev/null)" ] && break
+            sleep 1
+        done
     fi
     stop_one slurmd "$DIR/slurmd.pid"
     stop_one slurmctld "$DIR/slurmctld.pid"

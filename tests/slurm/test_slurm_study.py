@@ -201,17 +201,25 @@ def _wait_preempted(study: Study, run_id: str) -> dict[str, str]:
     pytest.fail(f"run {run_id} was not marked preempted within 120 s:\n{study.tail()}")
 
 
+def _restarts(task: str, env: dict[str, str]) -> int:
+    m = re.search(r"\bRestarts=(\d+)", _slurm("scontrol", "-o", "show", "job", task, env=env, check=False))
+    return int(m.group(1)) if m else 0
+
+
 def _release_requeued(study: Study, task: str) -> None:
-    """A requeued task waits ~150 s (its BeginTime) before it may run again: release it now."""
+    """Once the task is requeued (its restart count goes up), release it: a requeued task waits
+    ~150 s (its BeginTime) before it may run again."""
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         state = _state(task, study.slurm_env)
-        if state == "RUNNING":
-            return
-        if state == "PENDING":
-            _slurm("scontrol", "update", f"JobId={task}", "StartTime=now", env=study.slurm_env, check=False)
+        if _restarts(task, study.slurm_env) >= 1:
+            if state == "RUNNING":
+                return
+            if state == "PENDING":
+                _slurm("scontrol", "update", f"JobId={task}", "StartTime=now", env=study.slurm_env, check=False)
         time.sleep(1)
-    pytest.fail(f"requeued task {task} did not run again within 180 s (state {_state(task, study.slurm_env)!r})")
+    pytest.fail(f"task {task} was not requeued and run again within 180 s (state {_state(task, study.slurm_env)!r}, "
+                f"restarts {_restarts(task, study.slurm_env)}):\n{study.tail()}")
 
 
 def _wait_done(study: Study) -> None:
@@ -297,3 +305,21 @@ def test_cancelled_task_hands_its_run_to_the_other_task(
     _check_outcome(study, preempted=run_id, before=before, case="scancel", task=task)
     cancelled = study.logs()[f"{name}-{study.job}_{task}.log"]
     assert "(restart 1)" not in cancelled, cancelled[-3000:]  # scancel is final: the other task took the run
+
+
+def test_time_limit_warning_makes_the_task_requeue_itself(
+        tmp_path: Path, synth: Path, postgres_url: str, tracking_server: str, slurm_env: dict[str, str]) -> None:
+    """The signal `--signal=B:USR1@120` sends before the time limit, sent now to the batch shell (the
+    exec'd launcher): the run checkpoints and the launcher requeues its own task (slurm.requeue_self)."""
+    name = f"slurm-usr1-{uuid.uuid4().hex[:6]}"
+    study = _submit(_workspace(tmp_path, synth, name), name, postgres_url=postgres_url, url=tracking_server,
+                    slurm_env=slurm_env)
+    run_id, task = _mid_training(study)
+    task_id = f"{study.job}_{task}"
+    _slurm("scancel", "--batch", "--signal=USR1", task_id, env=slurm_env)
+    before = _wait_preempted(study, run_id)
+    _release_requeued(study, task_id)  # nobody but the task itself requeued it
+    _wait_done(study)
+    _check_outcome(study, preempted=run_id, before=before, case="time-limit warning (USR1)", task=task)
+    log = study.logs()[f"{name}-{study.job}_{task}.log"]
+    assert "(restart 0)" in log and "(restart 1)" in log, log[-3000:]

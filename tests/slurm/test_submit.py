@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -102,10 +103,23 @@ def test_refusals_are_one_line_exit_2_and_write_nothing(ws: Path, argv: list[str
     assert res.stdout == "" and not (ws / "mlruns").exists()
 
 
-def test_without_sbatch_submit_says_so(ws: Path, tmp_path: Path) -> None:
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # closed again when the socket goes
+
+
+def test_an_unreachable_queue_fails_at_submit_not_in_every_task(ws: Path) -> None:
+    res = run_i2ploc("study", "submit", NAME, "--storage", f"postgresql://u@127.0.0.1:{_closed_port()}/db", cwd=ws)
+    assert_one_error_line(res, code=2, needle="cannot connect")
+    assert not (ws / "mlruns").exists()
+
+
+@pytest.mark.postgres
+def test_without_sbatch_submit_says_so(ws: Path, tmp_path: Path, postgres_url: str) -> None:
     empty = tmp_path / "bin"
     empty.mkdir()
-    res = run_i2ploc("study", "submit", NAME, "--storage", PG, cwd=ws, env={"PATH": str(empty)})
+    res = run_i2ploc("study", "submit", NAME, "--storage", postgres_url, cwd=ws, env={"PATH": str(empty)})
     assert_one_error_line(res, code=2, needle="sbatch not found")
     assert not (ws / "mlruns").exists()
 
