@@ -71,12 +71,13 @@ class VGGTeacher(nn.Module):
         # only the layers after conv5_3 may be absent from the model (VGG16 has none with weights)
         wanted = {k.removeprefix("features."): v for k, v in state.items() if k.startswith("features.")
                   and k.removeprefix("features.") in own}
-        missing = sorted(set(own) - set(wanted))
+        missing = sorted(f"features.{k}" for k in set(own) - set(wanted))
         unexpected = sorted(k for k in state if not k.startswith(("features.", "classifier.")))
         if missing or unexpected:
+            parts = [f"{len(keys)} {what} keys {key_list(keys)}" for what, keys in
+                     (("missing", missing), ("unexpected", unexpected)) if keys]
             raise CheckpointError(f"{source}: does not fit the VGG16 teacher (a torchvision VGG16 state dict): "
-                                  f"{len(missing)} missing keys {key_list(missing)}; {len(unexpected)} unexpected "
-                                  f"keys {key_list(unexpected)}")
+                                  + "; ".join(parts))
         wrong = [f"features.{k} {tuple(v.shape)} vs model {tuple(own[k].shape)}" for k, v in wanted.items()
                  if tuple(v.shape) != tuple(own[k].shape)]
         if wrong:

@@ -177,6 +177,7 @@ class CattaneoConfig(_VoxelFamily):
     """Cattaneo et al. (ICRA 2020) as the VXP code builds it: VGG16 teacher, sparse-3D-conv student."""
 
     family: Literal["cattaneo"] = "cattaneo"
+    image_size: Size2 = (240, 720)  # the whole image_2 frame, resized
     cattaneo_vgg_widths: tuple[Size, Size, Size, Size, Size] = (64, 128, 256, 512, 512)  # VGG16 stages
     cattaneo_voxel_size: Metres = 0.75  # cubic voxels
     cattaneo_range: tuple[float, float, float, float, float, float] = (0.0, -25.0, -25.0, 50.0, 25.0, 25.0)

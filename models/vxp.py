@@ -68,9 +68,10 @@ class ViTTeacher(nn.Module):
         kept = {k: v for k, v in state.items() if k not in dropped}
         missing, unexpected = sorted(set(own) - set(kept)), sorted(set(kept) - set(own))
         if missing or unexpected:
-            raise CheckpointError(f"{source}: does not fit the ViT teacher (a timm ViT state dict): {len(missing)} "
-                                  f"missing keys {key_list(missing)}; {len(unexpected)} unexpected keys "
-                                  f"{key_list(unexpected)}")
+            parts = [f"{len(keys)} {what} keys {key_list(keys)}" for what, keys in
+                     (("missing", missing), ("unexpected", unexpected)) if keys]
+            raise CheckpointError(f"{source}: does not fit the ViT teacher (a timm ViT state dict): "
+                                  + "; ".join(parts))
         wrong = [f"{k} {tuple(v.shape)} vs model {tuple(own[k].shape)}" for k, v in kept.items()
                  if tuple(v.shape) != tuple(own[k].shape)]
         if wrong:
