@@ -260,6 +260,12 @@ def test_sequence_reports_split_the_queries_by_test_sequence(study: Study) -> No
     text = rp.render_many(reports, fmt="csv")
     rows = list(csv.DictReader(io.StringIO(text)))
     assert {r["scope"] for r in rows} == {"test sequence highway", "test sequence urban"} and "recall@1_mean" in rows[0]
+    # Holm over rows x sequences: one family of 2 rows x 2 sequences, not 2 families of 2
+    tested = [(t, r) for t in reports for r in t.rows if r.p_value is not None]
+    assert len(tested) == 4
+    assert [r.p_adjusted for _, r in tested] == pytest.approx(stats.holm([r.p_value for _, r in tested]))
+    assert all("Holm-corrected over 4 comparisons (rows x 2 test sequences)" in " ".join(t.notes) for t in reports)
+    assert all(t.design is not None and t.design.comparisons == 4 for t in reports)
 
 
 def test_sequence_reports_without_per_sequence_metrics_are_a_user_error(study: Study) -> None:

@@ -53,3 +53,20 @@ def test_power_plan_prefers_the_pilot_and_checks_its_inputs() -> None:
     without = type(demo)(**{**demo.__dict__, "spec": demo.spec.model_copy(update={"baseline": None})})
     with pytest.raises(UserError, match="no baseline"):
         power_plan(without, results=[])
+
+
+def test_plan_of_a_study_with_a_seed_rule_shows_the_rounds(tmp_path: Path) -> None:
+    """A fresh project: 0 rounds done, the first round trains the start seeds of every row."""
+    import yaml
+
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "studies" / "adaptive.yaml").write_text(yaml.safe_dump({
+        "name": "adaptive", "base": {"preset": "tiny"}, "baseline": "none",
+        "seeds": {"start": 3, "max": 16, "until": {"halfwidth": 3.0}},
+        "rows": {"none": {"model.saliency": False}, "attn": {"model.saliency": True}}}, sort_keys=False))
+    res = run_i2ploc("study", "plan", "adaptive", cwd=tmp_path)
+    assert res.code == 0, res.stderr
+    out = " ".join(res.stdout.split())
+    assert "seed rule: start 3, +2 per round up to 16 seeds a row" in out and "rounds done: 0" in out
+    assert "round 1 adds: none +3 (to 3), attn +3 (to 3)" in out
+    assert "6 runs:" in out  # the plan table holds the first round's runs
