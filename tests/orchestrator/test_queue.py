@@ -334,7 +334,7 @@ def test_real_tiny_runs_through_two_workers_and_report(ws: Path) -> None:
     table = rp.build_report(study)
     assert all(r.seeds == 1 and r.cells["test/recall@1"].n == 1 for r in table.rows)
     assert all(math.isfinite(r.cells["test/recall@1"].ci[0]) for r in table.rows)  # per-query CSVs were read
-    assert _row_params(table) and table.rows[0].p_value is None and table.rows[1].test == "mcnemar"
+    assert _row_params(table) and table.rows[0].p_value is None and table.rows[1].test == "mcnemar (query-level)"
     parent = next(r for r in tracking.find_runs(experiment="real") if r.tags.get("i2ploc.kind") == "study-launch")
     assert {"report.md", "report.csv", "real.yaml"} <= set(tracking.list_artifacts(parent.run_id))
     assert {"plots/study_metrics.png", "plots/study_recall.png"} <= set(tracking.list_artifacts(parent.run_id, "plots"))
