@@ -389,18 +389,19 @@ def supervise(procs: Sequence[mp.process.BaseProcess], *, tick: Callable[[list[b
             if not any(alive):
                 return
             wait([p.sentinel for p, up in zip(procs, alive, strict=True) if up], timeout=poll_s)
-    except KeyboardInterrupt:
-        stop(procs)
+    except KeyboardInterrupt as err:
+        stop(procs, sig=err.signum if isinstance(err, LauncherStop) else signal.SIGTERM)
         raise
 
 
-def stop(procs: Sequence[mp.process.BaseProcess], *, join_s: float = JOIN_S) -> None:
-    """SIGTERM to the live workers (each checkpoints after its current step and exits), then wait
-    `join_s` in all, then SIGKILL whatever is left, so that no worker outlives its launcher."""
+def stop(procs: Sequence[mp.process.BaseProcess], *, join_s: float = JOIN_S, sig: int = signal.SIGTERM) -> None:
+    """`sig` (the launcher's own stop signal, else SIGTERM) to the live workers: each checkpoints after
+    its current step and exits; wait `join_s` in all, then SIGKILL whatever is left, so that no
+    worker outlives its launcher."""
     for p in procs:
-        if p.is_alive():
+        if p.is_alive() and p.pid is not None:
             with contextlib.suppress(OSError):
-                p.terminate()
+                os.kill(p.pid, sig)
     deadline = time.monotonic() + join_s
     for p in procs:
         p.join(timeout=max(0.0, deadline - time.monotonic()))

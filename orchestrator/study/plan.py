@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from orchestrator.study.expand import PlannedRun, Study
+from orchestrator.tags import PREEMPTED as PREEMPTED_TAG
 
 RunState = Literal["done", "running", "failed", "pending"]
 
@@ -47,6 +48,8 @@ def run_state(records: Iterable[RunRecord]) -> tuple[RunState, RunRecord | None]
     last = recs[-1]
     if last.status in ("RUNNING", "SCHEDULED"):
         return "running", last
+    if last.status == "KILLED" and PREEMPTED_TAG in (last.tags or {}):
+        return "pending", last  # stopped by a signal after a checkpoint: it resumes, nothing failed
     return "failed", last
 
 
