@@ -37,18 +37,29 @@ simulation with a seed std of 2 points of R@1 and 300 queries of varying difficu
   the interval is the set of differences the test would not reject). Query difficulty cancels in
   the difference, so the seed part dominates. Two tests, the report names the one used per row:
   * seed-paired t (`paired-t`), when both rows ran the same seed numbers AND have the same
-    trainable parameter shapes (then a seed fixes initialisation and data order in both rows, and
-    the two rows' seed effects may be correlated): t on the k per-seed differences, df = k - 1.
-    Exact for any pair of seed variances and any correlation; correlated seeds make it stronger.
+    trainable parameter shapes (then a seed fixes initialisation and data order in both rows, so
+    their runs may be correlated seed by seed AND query by query): the per-seed differences are
+    analysed as ONE row (`paired_moments`: their own query residual is subtracted, not two
+    independent ones), t on their mean, df = k - 1. Exact for any pair of seed variances and any
+    correlation under normal seed effects.
   * Welch-type t (`welch-t`) otherwise: the two seed variances are estimated apart, with
     Satterthwaite's degrees of freedom corrected for the bias of the plug-in (a squared sample
     variance over-estimates sigma^4 by (k + 1) / (k - 1)), nu = (k + 1) r - 2 for equal k with
     r = (A + B)^2 / (A^2 + B^2), clamped to [min k - 1, k_a + k_b - 2]. The plain plug-in df rejected a
     true null 0.021-0.033 of the time at 2 seeds (conservative); the pooled df (k_a + k_b - 2) of the
     earlier table 0.058-0.074 at 3-5 seeds for seed SDs 1 vs 4 and 0.5 vs 6 points (anti-
-    conservative). Numbers for both: tests/orchestrator/test_stats.py.
+    conservative). It assumes independent rows: two rows coupled query by query (same seeds, other
+    shapes) shrink its query part.
   The query part the seed spread does not hold (rows that differ query by query beyond the seed
-  noise) is added to the variance; the degrees of freedom stay those of the seeds.
+  noise) is added to the variance UNclamped (an unbiased moment; a clamp at 0 biased the variance up
+  and made the paired test reject 0.028 at 2 seeds), the total kept >= half the seed part; the
+  degrees of freedom stay those of the seeds.
+  Measured (tests/orchestrator/test_stats_difference.py, 4,000 replicates a case, 300 queries):
+  type-I 0.036-0.056 for seed SDs 1 vs 4 and 0.5 vs 6 points at correlation 0 / 0.5 / 0.9 and 2 / 3 / 5
+  seeds; Delta coverage 0.947-0.963; near the ceiling (mean 0.95) with seed SD 2 points 0.033-0.053,
+  except 2 seeds at correlation 0.9 (0.070). NOT held: the ceiling with seed SDs 1 vs 4 or 0.5 vs 6
+  (the clip skews one row's seed values: 0.053-0.10), and paired power >= Welch power only at
+  correlation 0.9 with 3-5 seeds (at 0.5, and at 2 seeds, the k - 1 df cost more than pairing gives).
 - One seed in a row: its seed variance cannot be estimated, so there is no test of the module
   effect, only Delta (`difference` says test "" and p NaN); with one seed in BOTH rows and binary
   outcomes a query-level McNemar p is available (`query_level_test`) and must be labelled so: it
@@ -58,7 +69,7 @@ simulation with a seed std of 2 points of R@1 and 300 queries of varying difficu
   seed SDs (sigma, the spread of one seed's value, query noise included) in both rows, the
   noncentral t of the Welch statistic at df 2k - 2, two-sided, at alpha / m for m comparisons
   (Holm's first and strictest step, so the power of every comparison is at least this). Pairing
-  can only help (its gain depends on a seed correlation a plan does not know).
+  can help when seeds correlate strongly (a correlation a plan does not know).
 Holm's step-down correction keeps the family-wise error at alpha over all rows compared.
 """
 
