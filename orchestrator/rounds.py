@@ -147,7 +147,7 @@ def run_rounds(study: Study, **launch: Any) -> LaunchResult:
         result = run_study(current, **launch)
         total = result if total is None else replace(
             result, executed=total.executed + result.executed, wall_s=total.wall_s + result.wall_s,
-            runs_s=total.runs_s + result.runs_s, runs=(*total.runs, *result.runs))
+            runs_s=total.runs_s + result.runs_s)  # runs: the last round's lines cover every seed so far
         if not result.complete or not finished_hashes(current) >= {r.config_hash for r in current.unique_runs()}:
             return total
         table = compute_report(current, results=load_results(current), metrics=(rule.until.metric,), n_boot=200)

@@ -244,9 +244,14 @@ def launch(name: str, *, workers: int | None, devices: str | None, storage: str 
     if live is not None:
         live.start()
     try:
-        result = ln.run_study(s, workers=workers, devices=devices, storage=storage, on_update=update,
-                              launch=launch, checkpoints=runs_dir,  # type: ignore[arg-type]
-                              checkpoint_every_s=checkpoint_every * 60 if checkpoint_every > 0 else None)
+        kwargs = {"workers": workers, "devices": devices, "storage": storage, "on_update": update, "launch": launch,
+                  "checkpoints": runs_dir, "checkpoint_every_s": checkpoint_every * 60 if checkpoint_every > 0 else None}
+        if s.spec.seed_rule is not None:  # seeds added in rounds until every Delta interval is narrow enough
+            from orchestrator.rounds import run_rounds
+
+            result = run_rounds(s, **kwargs)
+        else:
+            result = ln.run_study(s, **kwargs)  # type: ignore[arg-type]
     except KeyboardInterrupt as stop:
         if live is not None:
             live.stop()
