@@ -382,3 +382,34 @@ def test_rich_table_fits_the_width_and_names_the_columns_it_leaves_out(table: rp
         assert not left_out and "params" in text and "time/run" in text
     else:
         assert left_out and "params" in " ".join(lines[lines.index(left_out[0]):])
+
+
+def test_delta_interval_in_every_text_format(table: rp.Report) -> None:
+    row = _row(table, "Attn+Euc")
+    lo, hi = row.delta_ci
+    by = {r["row"]: r for r in csv.DictReader(io.StringIO(rp.render(table, fmt="csv")))}
+    assert float(by["Attn+Euc"]["delta_ci_low"]) == pytest.approx(lo) and by["Attn+Euc"]["test"] == stats.WELCH_T
+    assert by["Attn"]["delta_ci_low"] == "" and by["Attn"]["p_holm"] == ""  # one seed: Delta only
+    text = f"[{lo * 100:+.1f}, {hi * 100:+.1f}]"
+    md_line = next(x for x in rp.render(table, fmt="md").splitlines() if x.startswith("| Attn+Euc"))
+    assert text in md_line and "| Welch |" in md_line
+    assert text in rp.render(table, fmt="latex", latex="full")
+    import json
+
+    (j,) = json.loads(rp.render(table, fmt="json"))
+    jrow = next(r for r in j["rows"] if r["row"] == "Attn+Euc")
+    assert jrow["delta_ci"] == pytest.approx([lo, hi]) and jrow["test"] == stats.WELCH_T
+
+
+def test_the_notes_state_the_estimand_the_design_and_the_no_positive_policy(study: Study, table: rp.Report) -> None:
+    notes = " ".join(table.notes)
+    assert "as an expected value over training seeds and test-query sets" in notes
+    d = table.design
+    assert d is not None and d.seeds == 3 and d.comparisons == 1  # one row has a test (Attn has one seed)
+    assert d.mde == pytest.approx(stats.minimal_detectable_effect(seed_sd=d.seed_sd, seeds=3, comparisons=1))
+    assert "design: minimal detectable effect on test/recall@1 at power 0.8 with 3 seeds per row" in notes
+    assert f"{d.mde * 100:.1f} points" in notes
+    assert "left out of Recall@N (not the paper's denominator)" in notes and "eval.no_positive=exclude" in notes
+    fail = [rp.RunResult(**{**r.__dict__, "no_positive": "fail"}) for r in _results(study)]
+    assert "count as failures (the paper's denominator" in " ".join(rp.compute_report(study, results=fail,
+                                                                                      n_boot=50).notes)
