@@ -116,21 +116,35 @@ _CREATING = ".creating-"  # temporary stores: .<db name>.creating-<host>-<pid>
 
 
 def check_reachable(uri: str, *, timeout_s: float = PROBE_TIMEOUT_S) -> None:
-    """UserError unless the tracking server at `uri` answers HTTP within `timeout_s`.
+    """UserError unless an MLflow tracking server answers at `uri` within `timeout_s`.
 
     MLflow's own client retries a refused connection with backoff for minutes
-    (MLFLOW_HTTP_REQUEST_MAX_RETRIES, MLFLOW_HTTP_REQUEST_TIMEOUT); one short probe first tells a
-    wrong address at once. Any HTTP answer (even 401 or 404: a proxy, an auth layer) counts as reachable.
+    (MLFLOW_HTTP_REQUEST_MAX_RETRIES, MLFLOW_HTTP_REQUEST_TIMEOUT); a short probe first tells a
+    wrong address at once: its /health, else its REST API (a server behind an auth layer answers
+    401 / 403, which counts: MLflow's client sends the credentials). Something else that answers
+    HTTP (a proxy's 404) is not a tracking server either.
     """
+    base = uri.rstrip("/")
+    code = _http_status(f"{base}/health", uri=uri, timeout_s=timeout_s)
+    if code == 200 or code in (401, 403):
+        return
+    api = f"{base}/api/2.0/mlflow/experiments/search?max_results=1"
+    code = _http_status(api, uri=uri, timeout_s=timeout_s)
+    if code != 200 and code not in (401, 403):
+        raise UserError(f"tracking server {uri} (MLFLOW_TRACKING_URI) answers, but not as an MLflow tracking "
+                        f"server (HTTP {code} on {api}): check the address")
+
+
+def _http_status(url: str, *, uri: str, timeout_s: float) -> int:
+    """The HTTP status `url` answers with; UserError when nothing answers within `timeout_s`."""
     import urllib.error
     import urllib.request
 
-    url = uri.rstrip("/") + "/health"
     try:
-        with urllib.request.urlopen(url, timeout=timeout_s):  # noqa: S310 (http(s) only: is_remote)
-            return
-    except urllib.error.HTTPError:
-        return
+        with urllib.request.urlopen(url, timeout=timeout_s) as r:  # noqa: S310 (http(s) only: is_remote)
+            return int(r.status)
+    except urllib.error.HTTPError as err:
+        return int(err.code)
     except (urllib.error.URLError, OSError, ValueError) as err:
         reason = getattr(err, "reason", err)
         text = getattr(reason, "strerror", None) or str(reason) or type(reason).__name__

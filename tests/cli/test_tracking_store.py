@@ -189,3 +189,52 @@ def test_kill_9_while_the_store_is_created_leaves_no_store_or_a_whole_one(delay:
     assert db.is_file() and not any(folder.glob(".mlflow.db.creating-*"))
     res = run_i2ploc("study", "plan", "st", cwd=project)
     assert res.code == 0 and "Traceback" not in res.stderr, res.stderr
+
+
+def test_an_http_server_that_is_not_mlflow_is_one_line(project: Path, prepared: Path) -> None:
+    import http.server
+    import threading
+
+    class NotFound(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+            self.send_error(404)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), NotFound)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        _study(project, prepared)
+        res = run_i2ploc("study", "plan", "st", cwd=project, timeout=60,
+                         env={"MLFLOW_TRACKING_URI": f"http://127.0.0.1:{server.server_address[1]}"})
+    finally:
+        server.shutdown()
+    assert_one_error_line(res, code=2, needle="not as an MLflow tracking server (HTTP 404")
+
+
+@pytest.mark.slow
+def test_a_real_tracking_server_passes_the_probe(project: Path, prepared: Path, tmp_path: Path) -> None:
+    _study(project, prepared)
+    port = _closed_port()
+    server = subprocess.Popen([str(ENTRY_POINT.parent / "mlflow"), "server", "--backend-store-uri",
+                               f"sqlite:///{tmp_path / 'server.db'}", "--host", "127.0.0.1", "--port", str(port),
+                               "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        import urllib.request
+
+        def up() -> bool:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
+                    return True
+            except OSError:
+                return False
+
+        assert _wait_for(up, timeout=120), "mlflow server did not start"
+        res = run_i2ploc("study", "plan", "st", cwd=project, timeout=120,
+                         env={"MLFLOW_TRACKING_URI": f"http://127.0.0.1:{port}"})
+        assert res.code == 0 and "1 runs" in res.stdout, res.stderr
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
