@@ -74,7 +74,7 @@ def tracking_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     with log.open("wb") as out:
         proc = subprocess.Popen([exe, "server", "--backend-store-uri", f"sqlite:///{base / 'mlflow.db'}",
                                  "--artifacts-destination", str(base / "artifacts"), "--serve-artifacts",
-                                 "--host", "127.0.0.1", "--port", str(port), "--workers", "2"],
+                                 "--host", "127.0.0.1", "--port", str(port), "--workers", "4"],
                                 cwd=base, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + SERVER_START_S
@@ -185,7 +185,7 @@ def _mid_training(study: Study) -> tuple[str, int]:
             if m and 1 in steps and EPOCHS - 1 not in steps:
                 return r.info.run_id, int(m.group(1))
         assert _state(study.job, study.slurm_env), f"job {study.job} ended before a run trained:\n{study.tail()}"
-        time.sleep(0.5)
+        time.sleep(1)  # the server also answers the tasks: do not crowd it
     pytest.fail(f"no run mid-training within {ACT_TIMEOUT_S} s:\n{study.tail()}")
 
 
