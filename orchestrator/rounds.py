@@ -107,14 +107,28 @@ def replay(study: Study, *, results: Sequence[RunResult], finished: set[str], n_
         previous, counts = counts, new
 
 
-def rounds_lines(study: Study) -> list[str]:
-    """What `study plan` prints for a study with a seed rule: rounds done, the widths, what comes next."""
+def stored_state(study: Study) -> RoundsState:
+    """`replay` on what the tracking store holds (every seed the rule may use is looked up)."""
     from orchestrator.launch import finished_hashes
     from orchestrator.report import load_results
 
+    widest = with_seeds(study, {row: _rule(study).max for row in study.rows})
+    return replay(study, results=load_results(widest), finished=finished_hashes(widest))
+
+
+def current_study(study: Study) -> Study:
+    """A seed-rule study with the seeds of its round in progress (or its last round when stopped): what
+    `report` tables and `plan` lists; a study with a list of seeds is returned as it is."""
+    if study.spec.seed_rule is None:
+        return study
+    state = stored_state(study)
+    return with_seeds(study, state.next_counts or state.counts)
+
+
+def rounds_lines(study: Study) -> list[str]:
+    """What `study plan` prints for a study with a seed rule: rounds done, the widths, what comes next."""
     rule = _rule(study)
-    widest = with_seeds(study, {row: rule.max for row in study.rows})
-    state = replay(study, results=load_results(widest), finished=finished_hashes(widest))
+    state = stored_state(study)
     lines = [f"seed rule: start {rule.start}, +{rule.step} per round up to {rule.max} seeds a row, until the Δ "
              f"interval of {rule.until.metric} is at most ±{rule.until.halfwidth:g}; rounds done: {state.rounds_done}"]
     if state.widths:

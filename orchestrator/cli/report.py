@@ -79,6 +79,10 @@ def report(
 
         check_output_file(out, what="--out")
     study = load_checked(name, set_=set_)  # the runs of `study run NAME --set ...` need the same --set
+    if study.spec.seed_rule is not None:  # a seed rule: the seeds its rounds have reached so far
+        from orchestrator.rounds import current_study
+
+        study = current_study(study)
     tables = rp.build_reports(study, metrics=metrics, by=by.value)
     if not any(r.seeds for t in tables for r in t.rows):
         from orchestrator.launch import finished_hashes

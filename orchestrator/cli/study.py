@@ -107,6 +107,10 @@ def plan(name: NameArg, storage: StorageOpt = None, workers: WorkersOpt = None, 
     from orchestrator import study as st
 
     s = load_checked(name, set_=set_)
+    if s.spec.seed_rule is not None:  # a seed rule: the runs of the round in progress
+        from orchestrator.rounds import current_study
+
+        s = current_study(s)
     if power:  # before anything is printed: no seed SD to plan with is one line, exit 2
         from orchestrator.report.power import study_power_lines
 

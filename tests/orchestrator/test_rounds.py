@@ -155,3 +155,43 @@ def test_type_one_error_and_coverage_under_the_rule(paired: bool) -> None:
     assert len(set(used.tolist())) >= 3  # the rule stops at different rounds
     assert 0.035 <= type_one <= 0.08
     assert 0.915 <= coverage <= 0.97
+
+
+# --------------------------------------------------------------------------- the loop, on a real launch
+@pytest.mark.slow
+def test_run_rounds_launches_round_after_round_and_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """run_rounds through orchestrator.launch.run_study with the queue tests' quick run function (real MLflow
+    runs, real workers and queue; only training is replaced by sleeping): start 2, +2 a round, max 6, a target
+    every interval meets. Rows grow to MIN_STOP (5) at least, so the rounds are 2, 4, 6 seeds; then it stops,
+    and a second call runs nothing."""
+    import os
+
+    import study_runfns
+
+    from orchestrator import tracking
+    from orchestrator.launch import finished_hashes
+    from orchestrator.study import load_study
+
+    here = Path(__file__).resolve().parent
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "studies").mkdir()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    monkeypatch.setenv("I2PLOC_TEST_LOG", str(tmp_path / "exec.log"))
+    monkeypatch.setenv("I2PLOC_TEST_EPOCH_S", "0.05")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(here), str(here.parents[1])]))
+    (tmp_path / "exec.log").touch()
+    (tmp_path / "studies" / "ad.yaml").write_text(
+        "name: ad\nbase: {preset: tiny, train: {epochs: 1}}\nbaseline: a\n"
+        "seeds: {start: 2, max: 6, step: 2, until: {halfwidth: 1000}}\n"
+        "rows: {a: {loss.euc_weight: 0}, b: {loss.euc_weight: 2}}\n")
+    study = load_study("ad")
+    result = rounds.run_rounds(study, workers=2, devices="cpu", run_fn=study_runfns.sleepy_run, log_report=False)
+    assert result.complete and result.executed == 12, result.failed  # 2 rows x (2 + 2 + 2) seeds
+    widest = with_seeds(study, {"a": 6, "b": 6})
+    assert finished_hashes(widest) == {r.config_hash for r in widest.runs}
+    launches = [r for r in tracking.find_runs(experiment="ad") if r.tags.get("i2ploc.kind") == "study-launch"]
+    assert len(launches) == 3  # one launch per round
+    state = rounds.stored_state(study)
+    assert state.stopped and state.rounds_done == 3 and state.counts == {"a": 6, "b": 6}
+    again = rounds.run_rounds(study, workers=1, devices="cpu", run_fn=study_runfns.sleepy_run, log_report=False)
+    assert again.executed == 0
