@@ -111,7 +111,9 @@ def client(uri: str | None = None) -> MlflowClient:
 # on. Here the schema is built in a temporary file beside the store and linked into place only
 # once complete: the store's name either does not exist or names a whole store.
 
-PROBE_TIMEOUT_S = 5.0  # a tracking server that does not accept a connection within this is "unreachable"
+# A tracking server that does not answer within this is "unreachable" (both probes together: a wrong
+# address is one line within ~15 s of the command's start; a busy server on a loaded machine took 5 s).
+PROBE_TIMEOUT_S = 10.0
 _CREATING = ".creating-"  # temporary stores: .<db name>.creating-<host>-<pid>
 
 
@@ -125,11 +127,12 @@ def check_reachable(uri: str, *, timeout_s: float = PROBE_TIMEOUT_S) -> None:
     HTTP (a proxy's 404) is not a tracking server either.
     """
     base = uri.rstrip("/")
+    deadline = time.monotonic() + timeout_s
     code = _http_status(f"{base}/health", uri=uri, timeout_s=timeout_s)
     if code == 200 or code in (401, 403):
         return
     api = f"{base}/api/2.0/mlflow/experiments/search?max_results=1"
-    code = _http_status(api, uri=uri, timeout_s=timeout_s)
+    code = _http_status(api, uri=uri, timeout_s=max(1.0, deadline - time.monotonic()))
     if code != 200 and code not in (401, 403):
         raise UserError(f"tracking server {uri} (MLFLOW_TRACKING_URI) answers, but not as an MLflow tracking "
                         f"server (HTTP {code} on {api}): check the address")
