@@ -158,6 +158,17 @@ def test_type_one_error_and_coverage_under_the_rule(paired: bool) -> None:
 
 
 # --------------------------------------------------------------------------- the loop, on a real launch
+def quick_run(cfg: object, **kwargs: object) -> object:
+    """The queue tests' sleepy run function, given only the keyword arguments it takes (the workers' call
+    may carry more, e.g. checkpoint settings the sleeping run has no use for)."""
+    import inspect
+
+    import study_runfns
+
+    takes = inspect.signature(study_runfns.sleepy_run).parameters
+    return study_runfns.sleepy_run(cfg, **{k: v for k, v in kwargs.items() if k in takes})
+
+
 @pytest.mark.slow
 def test_run_rounds_launches_round_after_round_and_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """run_rounds through orchestrator.launch.run_study with the queue tests' quick run function (real MLflow
@@ -165,8 +176,6 @@ def test_run_rounds_launches_round_after_round_and_stops(tmp_path: Path, monkeyp
     every interval meets. Rows grow to MIN_STOP (5) at least, so the rounds are 2, 4, 6 seeds; then it stops,
     and a second call runs nothing."""
     import os
-
-    import study_runfns
 
     from orchestrator import tracking
     from orchestrator.launch import finished_hashes
@@ -185,13 +194,13 @@ def test_run_rounds_launches_round_after_round_and_stops(tmp_path: Path, monkeyp
         "seeds: {start: 2, max: 6, step: 2, until: {halfwidth: 1000}}\n"
         "rows: {a: {loss.euc_weight: 0}, b: {loss.euc_weight: 2}}\n")
     study = load_study("ad")
-    result = rounds.run_rounds(study, workers=2, devices="cpu", run_fn=study_runfns.sleepy_run, log_report=False)
+    result = rounds.run_rounds(study, workers=2, devices="cpu", run_fn=quick_run, log_report=False)
     assert result.complete and result.executed == 12, result.failed  # 2 rows x (2 + 2 + 2) seeds
     widest = with_seeds(study, {"a": 6, "b": 6})
-    assert finished_hashes(widest) == {r.config_hash for r in widest.runs}
+    assert finished_hashes(widest) - {""} == {r.config_hash for r in widest.runs}  # "": the launch parents
     launches = [r for r in tracking.find_runs(experiment="ad") if r.tags.get("i2ploc.kind") == "study-launch"]
     assert len(launches) == 3  # one launch per round
     state = rounds.stored_state(study)
     assert state.stopped and state.rounds_done == 3 and state.counts == {"a": 6, "b": 6}
-    again = rounds.run_rounds(study, workers=1, devices="cpu", run_fn=study_runfns.sleepy_run, log_report=False)
+    again = rounds.run_rounds(study, workers=1, devices="cpu", run_fn=quick_run, log_report=False)
     assert again.executed == 0
