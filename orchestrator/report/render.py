@@ -312,7 +312,7 @@ def _latex_escape(s: str) -> str:
 
 # The rich table's columns in the order they are left out when the terminal is too narrow (the row name, the
 # seeds, the first metric, Delta with its interval and p always stay).
-_DROP_ORDER = ("params", "time/run", "paper", "epoch", "test", "marks", "other metrics", "95% CI", "switches")
+_DROP_ORDER = ("params", "time/run", "paper", "epoch", "marks", "other metrics", "test", "95% CI", "switches")
 
 
 def _rich(report: Report, *, width: int | None = None) -> Any:
