@@ -19,10 +19,9 @@ from typing import Any, Literal
 from optuna.trial import TrialState
 
 from orchestrator import queue as q
+from orchestrator import repair, tracking
 from orchestrator import tags as T
-from orchestrator import tracking
 from orchestrator import workers as w
-from orchestrator.config import HASH_PATTERN
 from orchestrator.data.lineage import CurrentDigests
 from orchestrator.stop import signal_name
 from orchestrator.storage import default_journal_path, open_storage
@@ -135,56 +134,6 @@ def _warn_changed_data(study: Study, stale: int) -> None:
                     "they no longer count as done and run again", stale, study.name)
 
 
-def close_ghost_launches(study: Study, *, grace_s: float = w.GRACE_S) -> list[str]:
-    """Launch parents left RUNNING by a launcher that is gone (kill -9, a lost machine) end KILLED.
-
-    A launch records its host and pid and refreshes a heartbeat tag while it runs: on this host a
-    dead pid decides at once, elsewhere a heartbeat older than the grace period. Returns the run ids closed.
-    """
-    host, now, closed = platform.node(), time.time(), []
-    for r in tracking.find_runs(experiment=study.name, tags={T.KIND: T.LAUNCH_KIND}):
-        if r.status != "RUNNING" or T.LAUNCH_PID not in r.tags:
-            continue
-        if r.tags.get(T.HOST) == host:
-            gone = not w.pid_alive(int(r.tags[T.LAUNCH_PID]))
-        else:
-            gone = now - float(r.tags.get(T.HEARTBEAT, r.start_s or 0.0)) > grace_s
-        if gone:
-            tracking.close_ghost(r.run_id, reason=f"launch process {r.tags.get(T.HOST, '?')}:{r.tags[T.LAUNCH_PID]} "
-                                                  "is gone; closed when the study was opened again")
-            log.warning("launch %s of %s was left RUNNING by a process that is gone: marked KILLED",
-                        r.run_id, study.name)
-            closed.append(r.run_id)
-    return closed
-
-
-def close_dead_attempts(study: Study, *, checkpoints: Path = w.CHECKPOINTS) -> list[str]:
-    """The clean-up a worker killed right after its run ended FINISHED did not do: training runs left
-    RUNNING beside a FINISHED run of the same config hash (dead attempts of it) are closed and
-    soft-deleted, and a FINISHED run without the active-time metric gets the time its run folder
-    saved. Nothing is left to run for these configs, so no worker would do it. Returns the hashes tidied."""
-    runs = [r for r in tracking.find_runs(experiment=study.name)
-            if T.ROW in r.tags and r.tags.get(T.KIND, T.TRAIN_KIND) == T.TRAIN_KIND]
-    # A run finished on data since regenerated is no reason to close a new attempt.
-    data = CurrentDigests.for_runs(study.unique_runs())
-    finished = {r.tags[T.CONFIG_HASH]: r for r in runs
-                if r.status == "FINISHED" and HASH_PATTERN.fullmatch(r.tags.get(T.CONFIG_HASH, ""))  # a path below
-                and data.current_run(r)}
-    tidied = []
-    for h, keep in finished.items():
-        dead = any(r.status == "RUNNING" and r.tags.get(T.CONFIG_HASH) == h for r in runs)
-        clock = checkpoints / study.name / h / q.ACTIVE_FILE
-        untimed = T.RUN_ACTIVE not in keep.metrics and clock.is_file()
-        if dead:
-            q.close_orphans(experiment=study.name, config_hash=h, keep=keep.run_id)
-        if untimed:
-            q.record_active_time(keep.run_id, clock=q.ActiveClock(clock))
-        if dead or untimed:
-            log.warning("run %s of %s finished but its worker was killed before tidying up: done now", h, study.name)
-            tidied.append(h)
-    return tidied
-
-
 def run_records(study: Study) -> list[RunRecord]:
     """The tracking store's child runs of the study (oldest first) as RunRecords. FINISHED runs that
     trained on other data than the study's folders hold now are left out (with a warning): their
@@ -208,8 +157,7 @@ def plan_study(study: Study, *, storage: str | None = None, queue_dir: Path | No
     """The plan, with MLflow's view corrected by the queue's: a RUNNING MLflow run whose worker is
     gone (kill -9) is pending (it resumes from its checkpoint on the next `study run`). Ghost
     launches (their launcher was killed) are closed on the way."""
-    close_ghost_launches(study)
-    close_dead_attempts(study)
+    repair.repair_study(study)
     plan = make_plan(study, records=run_records(study))
     live = _live_hashes(study, storage=storage, queue_dir=queue_dir)
     if live is None:
@@ -256,8 +204,7 @@ def run_study(
     qs = open_storage(storage, study=study.name, queue_dir=queue_dir, **({"grace_s": grace_s} if grace_s else {}))
     queue = q.Queue(qs, study=study.name)
     queue.check_overrides(study.overrides, joining=launch == "work")  # before anything is written
-    close_ghost_launches(study, grace_s=qs.grace_s)
-    close_dead_attempts(study, checkpoints=checkpoints or w.CHECKPOINTS)
+    repair.repair_study(study, grace_s=qs.grace_s, checkpoints=checkpoints or w.CHECKPOINTS)
     done_before = finished_hashes(study, warn=True)
     runs = study.unique_runs()
     todo = [r for r in runs if r.config_hash not in done_before]

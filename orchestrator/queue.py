@@ -45,15 +45,17 @@ import optuna
 from optuna.exceptions import UpdateFinishedTrialError
 from optuna.trial import FrozenTrial, TrialState
 
+from orchestrator import optuna_access as oa
 from orchestrator import tags as T
 from orchestrator import workers as w
+from orchestrator.active_time import ACTIVE_FILE, ActiveClock, record_active_time
 from orchestrator.config import HASH_PATTERN, RunConfig, config_hash
 from orchestrator.data.lineage import CurrentDigests
 from orchestrator.errors import UserError
+from orchestrator.repair import close_orphans
 from orchestrator.stop import Preempted
 from orchestrator.storage import CORE_ATTRS, QUEUE_STUDY_PREFIX, QueueStorage, open_storage
 from orchestrator.study import PlannedRun
-from orchestrator.util import atomic_write
 from orchestrator.workers import A_BEAT, A_HOST, A_OUTCOME, A_PID, A_WORKER, RELEASED
 
 log = logging.getLogger(__name__)
@@ -203,27 +205,27 @@ class Queue:
         """Take one waiting trial (exactly one process gets each) and lease it to this process."""
         for t in self.trials(states=(TrialState.WAITING,)):
             try:
-                if not self.storage.set_trial_state_values(t._trial_id, state=TrialState.RUNNING):
+                if not self.storage.set_trial_state_values(oa.trial_id(t), state=TrialState.RUNNING):
                     continue
             except UpdateFinishedTrialError:
                 continue
-            w.lease(self.storage, t._trial_id, worker=worker, host=self.host, native=self.native)
+            w.lease(self.storage, oa.trial_id(t), worker=worker, host=self.host, native=self.native)
             attrs = t.user_attrs
             if not HASH_PATTERN.fullmatch(str(attrs.get(A_HASH, ""))):  # it names the run's folder
-                self.finish_trial(t._trial_id, state=TrialState.FAIL, outcome=FAILED,
+                self.finish_trial(oa.trial_id(t), state=TrialState.FAIL, outcome=FAILED,
                                   error=f"queued config hash is not 12 hex digits, got {attrs.get(A_HASH)!r}")
                 continue
             try:
                 cfg = RunConfig.model_validate(json.loads(attrs[A_CONFIG]))
             except Exception as err:  # a trial written by an incompatible version of the config schema
-                self.finish_trial(t._trial_id, state=TrialState.FAIL, outcome=FAILED,
+                self.finish_trial(oa.trial_id(t), state=TrialState.FAIL, outcome=FAILED,
                                   error=f"config of queued run does not validate here: {str(err).splitlines()[0]}")
                 continue
             if config_hash(cfg) != attrs[A_HASH]:
-                self.finish_trial(t._trial_id, state=TrialState.FAIL, outcome=FAILED,
+                self.finish_trial(oa.trial_id(t), state=TrialState.FAIL, outcome=FAILED,
                                   error="config hash differs on this worker (different code version?)")
                 continue
-            return Job(trial_id=t._trial_id, number=t.number, config_hash=attrs[A_HASH], row=attrs[A_ROW],
+            return Job(trial_id=oa.trial_id(t), number=t.number, config_hash=attrs[A_HASH], row=attrs[A_ROW],
                        seed=int(attrs[A_SEED]), config=cfg)
         return None
 
@@ -443,60 +445,6 @@ def _local_epoch(run_dir: Path) -> int:
         return int(ckpt["epoch"]) if ckpt else 0
     except Exception:
         return 0
-
-
-ACTIVE_FILE = "active_s"  # in the run's folder: working seconds of its earlier attempts
-
-
-class ActiveClock:
-    """A run's working time over all its attempts: what earlier attempts saved in `path`, plus this
-    attempt's time so far. Saved at every heartbeat, so a kill -9 loses at most one beat."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.t0 = time.monotonic()
-        try:
-            self.before = float(path.read_text())
-        except (OSError, ValueError):
-            self.before = 0.0
-
-    @property
-    def seconds(self) -> float:
-        return self.before + time.monotonic() - self.t0
-
-    def save(self) -> None:
-        try:
-            atomic_write(self.path, f"{self.seconds:.3f}")
-        except OSError:  # best effort: the run matters more than its clock
-            log.debug("could not save the active time to %s", self.path, exc_info=True)
-
-
-def record_active_time(run_id: str, *, clock: ActiveClock) -> None:
-    """The run's working time as a metric (reports and ETAs read it instead of end - start)."""
-    from orchestrator import tracking
-
-    clock.save()
-    try:
-        tracker = tracking.Tracker(run_id=run_id)
-        tracker.log_metrics({T.RUN_ACTIVE: clock.seconds}, step=0)
-        tracker.flush()
-    except Exception:  # the tracking store hiccups: the run's result stands without it
-        log.warning("could not log %s for run %s", T.RUN_ACTIVE, run_id, exc_info=True)
-
-
-def close_orphans(*, experiment: str, config_hash: str, keep: str) -> None:
-    """Runs of this config hash left RUNNING by a worker killed before its first checkpoint (the
-    retry could not reopen them, so it made a new run): deleted (MLflow's soft delete, restorable),
-    so that exactly one run per config hash stays visible. The queue runs a hash on one worker at
-    a time, so any other RUNNING run of it is a dead attempt."""
-    from orchestrator import tracking
-
-    try:
-        for r in tracking.find_runs(experiment=experiment, tags={T.CONFIG_HASH: config_hash}):
-            if r.run_id != keep and r.status == "RUNNING" and T.ROW in r.tags:
-                tracking.close_orphan(r.run_id, reason=f"worker died before its first checkpoint; rerun as {keep}")
-    except Exception:
-        log.warning("could not close the dead attempts of run %s", config_hash, exc_info=True)
 
 
 def _emitter(events: Any, index: int) -> Callable[[WorkerEvent], None]:

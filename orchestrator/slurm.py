@@ -32,6 +32,7 @@ from urllib.parse import urlsplit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from orchestrator.errors import UserError
+from orchestrator.slurm_env import allocated_gpus, job_id  # noqa: F401 (allocated_gpus: re-exported)
 from orchestrator.uri import absolute, is_remote, is_sqlite
 
 log = logging.getLogger(__name__)
@@ -334,15 +335,6 @@ def follow_hints(spec: SubmitSpec, job_id: str) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- inside a task
-def job_id(env: Mapping[str, str] | None = None) -> str | None:
-    """This task's Slurm id: `ARRAYJOB_TASK` for an array task, else the job id; None outside Slurm."""
-    env = os.environ if env is None else env
-    array, task = env.get("SLURM_ARRAY_JOB_ID"), env.get("SLURM_ARRAY_TASK_ID")
-    if array and task:
-        return f"{array}_{task}"
-    return env.get("SLURM_JOB_ID") or None
-
-
 def requeue_self(env: Mapping[str, str] | None = None, *, timeout_s: float = 30) -> bool:
     """Put this Slurm task back in the queue (`scontrol requeue`), e.g. on the time-limit warning,
     after its run was checkpointed. True when Slurm accepted it; never raises; logs one line."""
@@ -363,16 +355,3 @@ def requeue_self(env: Mapping[str, str] | None = None, *, timeout_s: float = 30)
     return True
 
 
-def allocated_gpus(env: Mapping[str, str] | None = None) -> list[str] | None:
-    """The GPUs Slurm gave this job step (SLURM_STEP_GPUS) or job (SLURM_JOB_GPUS), as the node's
-    GPU indices; None outside Slurm or when it allocated none. Where Slurm also set
-    CUDA_VISIBLE_DEVICES (its GPU plugin does, renumbered 0..n-1 under a device cgroup), that
-    variable is the mask already in force."""
-    env = os.environ if env is None else env
-    if job_id(env) is None:
-        return None
-    for var in ("SLURM_STEP_GPUS", "SLURM_JOB_GPUS"):
-        ids = [g.strip() for g in env.get(var, "").split(",") if g.strip()]
-        if ids:
-            return ids
-    return None

@@ -35,13 +35,15 @@ import sys
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from optuna.exceptions import UpdateFinishedTrialError
 from optuna.trial import FrozenTrial, TrialState
+
+from orchestrator import optuna_access as oa
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +56,15 @@ JOIN_S = 25  # how long a launcher waits for a stopped worker to checkpoint and 
 CHECKPOINTS = Path("mlruns") / "checkpoints"
 CHECKPOINT_EVERY_S = 1800.0  # how often a study worker uploads its run's resumable checkpoint
 
-# The run function of every worker: runner.execute_run, or a test's stand-in with its signature.
-RunFn = Callable[..., Any]
+class RunFn(Protocol):
+    """The run function of every worker: runner.execute_run, or a test's stand-in with its signature
+    (a module-level function: it is pickled by name into spawned workers)."""
+
+    def __call__(self, cfg: Any, *, run_dir: Path, experiment: str, run_name: str,
+                 tags: Mapping[str, str] | None = None, parent_run_id: str | None = None,
+                 epoch_callback: Callable[[int, Mapping[str, float]], None] | None = None, quiet: bool = True,
+                 step_callback: Callable[[int, int, int], None] | None = None,
+                 checkpoint_every_s: float | None = None) -> Any: ...
 
 
 def default_run_fn(*args: Any, **kwargs: Any) -> Any:
@@ -178,14 +187,14 @@ def release_stale(study: Any, *, host: str, grace_s: float) -> list[FrozenTrial]
     a copy back is the caller's business (the queue re-enqueues the run, the tuner the parameters).
     """
     fail_stale_native(study)  # PostgreSQL heartbeat (its callback re-enqueues a copy)
-    storage = study._storage
+    storage = oa.storage_of(study)
     released = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         if not is_stale(t, host=host, grace_s=grace_s):
             continue
         try:
-            storage.set_trial_user_attr(t._trial_id, A_OUTCOME, RELEASED)
-            if not storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL):
+            storage.set_trial_user_attr(oa.trial_id(t), A_OUTCOME, RELEASED)
+            if not storage.set_trial_state_values(oa.trial_id(t), state=TrialState.FAIL):
                 continue
         except UpdateFinishedTrialError:
             continue  # its worker finished it, or another process released it first
@@ -273,7 +282,7 @@ def visible_gpus() -> list[str]:
     mask = os.environ.get("CUDA_VISIBLE_DEVICES")
     if mask is not None:
         return [d.strip() for d in mask.split(",") if d.strip()]
-    from orchestrator.slurm import allocated_gpus
+    from orchestrator.slurm_env import allocated_gpus
 
     allocated = allocated_gpus()
     if allocated is not None:

@@ -17,6 +17,7 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
+from orchestrator import repair
 from orchestrator import tags as T
 from orchestrator import workers as w
 from orchestrator.errors import UserError
@@ -210,6 +211,7 @@ def run_tune(
     kwargs: dict[str, Any] = {} if grace_s is None else {"grace_s": grace_s}
     qs = open_storage(storage, study=study.name, queue_dir=queue_dir, purpose="tune", **kwargs)
     warn_old_queue(qs)
+    repair.repair_study(study, grace_s=qs.grace_s)  # what dead processes left in the tracking store
     if spec.second_objective is not None and spec.pruner != "none":
         log.warning("pruning is off: Optuna cannot prune a two-objective search (%s, %s)",
                     spec.objective, spec.second_objective)

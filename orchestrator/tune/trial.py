@@ -21,6 +21,8 @@ import optuna
 from optuna.exceptions import UpdateFinishedTrialError
 from optuna.trial import FrozenTrial, Trial, TrialState
 
+from orchestrator import optuna_access as oa
+from orchestrator import repair
 from orchestrator import tags as T
 from orchestrator import workers as w
 from orchestrator.config import HASH_PATTERN
@@ -182,14 +184,14 @@ def work(spec: TuneWorkerSpec, *, run_fn: Callable[..., Any] | None = None) -> i
             warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
             trial = study.ask(fixed_distributions=dists)
         if A_KEY not in trial.user_attrs:  # a retry carries its dead predecessor's key (and checkpoints)
-            study._storage.set_trial_user_attr(trial._trial_id, A_KEY, uuid.uuid4().hex[:12])
-        w.lease(study._storage, trial._trial_id, worker=worker, host=host, native=qs.heartbeat_s is not None)
-        key = str(study._storage.get_trial_user_attrs(trial._trial_id).get(A_KEY))
+            oa.storage_of(study).set_trial_user_attr(oa.trial_id(trial), A_KEY, uuid.uuid4().hex[:12])
+        w.lease(oa.storage_of(study), oa.trial_id(trial), worker=worker, host=host, native=qs.heartbeat_s is not None)
+        key = str(oa.storage_of(study).get_trial_user_attrs(oa.trial_id(trial)).get(A_KEY))
         if not TRIAL_KEY_PATTERN.fullmatch(key):  # it names a folder that is deleted later: never a path
             _finish(study, trial, state=TrialState.FAIL,
                     attrs={A_OUTCOME: FAIL, A_ERROR: f"trial key from the storage is not 12 hex digits, got {key!r}"})
             continue
-        reason = excluded_reason(study._storage.get_trial(trial._trial_id), study.get_trials(deepcopy=False),
+        reason = excluded_reason(oa.storage_of(study).get_trial(oa.trial_id(trial)), study.get_trials(deepcopy=False),
                                  n_trials=spec.n_trials)
         if reason is not None:
             _finish(study, trial, state=TrialState.FAIL, attrs={A_OUTCOME: reason})
@@ -203,7 +205,7 @@ def _finish(study: optuna.Study, trial: Trial, *, state: TrialState, attrs: Mapp
             values: Sequence[float] | None = None) -> bool:
     """Record attrs, then the state (attrs first: a finished trial takes no attrs). False if already finished."""
     try:
-        w.set_attrs(study._storage, trial._trial_id, dict(attrs))
+        w.set_attrs(oa.storage_of(study), oa.trial_id(trial), dict(attrs))
         if state == TrialState.COMPLETE:
             study.tell(trial, values=list(values or []))
         elif state == TrialState.PRUNED:
@@ -223,7 +225,7 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
 
     tune = target.spec
     params = dict(trial.params)
-    key = str(study._storage.get_trial_user_attrs(trial._trial_id)[A_KEY])  # checked by work()
+    key = str(oa.storage_of(study).get_trial_user_attrs(oa.trial_id(trial))[A_KEY])  # checked by work()
     reported: set[int] = set()
     pruned = {"flag": False}
     pruning = not isinstance(study.pruner, optuna.pruners.NopPruner)
@@ -233,7 +235,7 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
     outcome_state, error = COMPLETE, None
     base_tags = {T.KIND: T.TRIAL_KIND, T.STUDY: target.study.name, T.ROW: target.row, T.TUNE_STUDY: target.name,
                  T.TRIAL_KEY: key, **{f"{T.PARAM_PREFIX}{k}": str(v) for k, v in params.items()}}
-    with w.heartbeat(study._storage, trial._trial_id, every=spec.heartbeat_s, native=qs.heartbeat_s is not None):
+    with w.heartbeat(oa.storage_of(study), oa.trial_id(trial), every=spec.heartbeat_s, native=qs.heartbeat_s is not None):
         for si, seed in enumerate(tune.seeds):
             try:
                 cfg = trial_config(target.base, params=params, seed=seed, source=f"{target.name} trial {trial.number}")
@@ -252,7 +254,7 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
                         trial.report(float(value), step)
                     reported.add(step)
                 with contextlib.suppress(Exception):
-                    study._storage.set_trial_user_attr(trial._trial_id, A_EPOCH, step)
+                    oa.storage_of(study).set_trial_user_attr(oa.trial_id(trial), A_EPOCH, step)
                     if metrics.get("val/queries"):  # the unit of the pruner's noise floor (through the
                         # trial, so that the trial should_prune reads carries it)
                         trial.set_user_attr(VAL_QUERIES_ATTR, int(metrics["val/queries"]))
@@ -275,7 +277,7 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
                 outcome_state, error = FAIL, f"{type(err).__name__}: {err}"
                 break
             run_ids.append(out.run_id)
-            _close_orphans(tracking, experiment=target.study.name, key=key, seed=seed, keep=out.run_id,
+            repair.close_trial_orphans(experiment=target.study.name, key=key, seed=seed, keep=out.run_id,
                            number=trial.number)
             if pruned["flag"]:
                 outcome_state = PRUNED
@@ -310,14 +312,3 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
         shutil.rmtree(Path(spec.checkpoints) / target.study.name / "tune" / slug(target.row) / key,
                       ignore_errors=True)
     return outcome_state
-
-
-def _close_orphans(tracking: Any, *, experiment: str, key: str, seed: int, keep: str, number: int) -> None:
-    """MLflow runs of this trial key and seed left RUNNING by a worker that died before its first
-    checkpoint (the retry could not reopen them): they end FAILED, matching the released trial."""
-    for r in tracking.find_runs(experiment=experiment, tags={T.TRIAL_KEY: key, T.SEED: str(seed)}):
-        if r.run_id != keep and r.status == "RUNNING":
-            tracking.Tracker(run_id=r.run_id).terminate(
-                status="FAILED", error=f"worker died before its first checkpoint; retried as trial {number}")
-
-

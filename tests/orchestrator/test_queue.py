@@ -153,7 +153,9 @@ def test_joining_workers_do_not_retry_failed_runs_but_a_new_launch_does(ws: Path
 @pytest.mark.parametrize("devices, workers, expected", [
     ("cpu", 2, ["cpu", "cpu"]), ("0,1", None, ["0", "1"]), ("0,1", 3, ["0", "1", "0"]), ("cpu", None, ["cpu"]),
 ])
-def test_devices_map_one_per_worker(devices: str, workers: int | None, expected: list[str]) -> None:
+def test_devices_map_one_per_worker(devices: str, workers: int | None, expected: list[str],
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")  # two GPUs visible (indices are checked against them)
     assert w.parse_devices(devices, workers=workers) == expected
 
 

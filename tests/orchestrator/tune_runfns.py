@@ -45,6 +45,8 @@ def quick_run(
     parent_run_id: str | None = None,
     epoch_callback: Callable[[int, Mapping[str, float]], None] | None = None,
     quiet: bool = True,
+    step_callback: Callable[[int, int, int], None] | None = None,
+    checkpoint_every_s: float | None = None,
 ) -> RunOutcome:
     t0 = time.monotonic()
     epoch_s = float(os.environ.get("I2PLOC_TEST_EPOCH_S", "0.01"))

@@ -63,12 +63,14 @@ def test_live_view_shows_counts_and_each_workers_run() -> None:
 
     snap = Snapshot(study="t", total=4, done=1, running=1, pending=2, started=time.time() - 5,
                     workers={0: WorkerView(device="cpu", row="Attn", seed=1, config_hash="abc123", epoch=2, epochs=4,
-                                           started=time.time() - 3, state="running"),
+                                           batch=4, batches=8, started=time.time() - 25, state="running"),
                              1: WorkerView(device="0", state="idle")},
                     last_events=["none seed 0 (ffff): FINISHED"])
     console = Console(width=160, record=True)
     console.print(status_view(snap))
     text = console.export_text()
     assert "done 1" in text and "running 1" in text and "pending 2" in text and "of 4" in text
-    assert "Attn seed 1 (abc123)" in text and "epoch 2/4" in text and "idle" in text
+    # 2 epochs done, the third half-way: its step progress, and the ETA from this pace (25 s for 2.5 epochs)
+    assert "Attn seed 1 (abc123)" in text and "epoch 3/4 batch 4/8" in text and "idle" in text
+    assert "0:25" in text and "0:15" in text  # elapsed, ETA
     assert "FINISHED" in text
