@@ -43,6 +43,9 @@ from orchestrator.tune.trial import (
 from orchestrator.workers import A_OUTCOME, A_WORKER, RELEASED
 
 log = logging.getLogger(__name__)
+# Optuna logs 'Using an existing study ...' at INFO on its own stderr handler: in the live view that
+# is noise (the session says what it resumed); warnings and errors still come through.
+optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 
 @dataclass
@@ -69,9 +72,12 @@ class TuneSnapshot:
     started: float = field(default_factory=time.time)
 
 
-def snapshot(study: optuna.Study, *, target: Target, n_trials: int | None) -> TuneSnapshot:
+def snapshot(study: optuna.Study, *, target: Target, n_trials: int | None, started: float | None = None
+             ) -> TuneSnapshot:
+    """The live view's data; `started`: when the session began (its clock; a snapshot is taken per poll)."""
     trials = study.get_trials(deepcopy=False)
-    snap = TuneSnapshot(name=target.name, n_trials=n_trials, steps=target.steps, used=budget_used(trials))
+    snap = TuneSnapshot(name=target.name, n_trials=n_trials, steps=target.steps, used=budget_used(trials),
+                        **({"started": started} if started is not None else {}))
     for t in trials:
         outcome = t.user_attrs.get(A_OUTCOME)
         state = outcome if outcome in (RELEASED, DUPLICATE, SURPLUS) else t.state.name
@@ -248,9 +254,11 @@ def _tune_one(target: Target, *, qs: QueueStorage, storage: str | None, queue_di
     status = "FINISHED"
     try:
         if len(specs) == 1 and specs[0].device == "cpu":
-            _run_here(specs[0], study=study, target=target, n_trials=n_trials, on_update=on_update, poll_s=poll_s)
+            _run_here(specs[0], study=study, target=target, n_trials=n_trials, on_update=on_update, poll_s=poll_s,
+                      started=t0)
         else:
-            _run_spawned(specs, study=study, target=target, n_trials=n_trials, on_update=on_update, poll_s=poll_s)
+            _run_spawned(specs, study=study, target=target, n_trials=n_trials, on_update=on_update, poll_s=poll_s,
+                         started=t0)
     except KeyboardInterrupt:
         status = "KILLED"
         raise
@@ -269,14 +277,14 @@ def _tune_one(target: Target, *, qs: QueueStorage, storage: str | None, queue_di
 
 
 def _run_here(spec: TuneWorkerSpec, *, study: optuna.Study, target: Target, n_trials: int | None,
-              on_update: Callable[[TuneSnapshot], None] | None, poll_s: float) -> None:
+              on_update: Callable[[TuneSnapshot], None] | None, poll_s: float, started: float) -> None:
     """One CPU worker in this process (no spawn cost); the view refreshes from a thread."""
     stop = threading.Event()
 
     def view() -> None:
         while not stop.wait(poll_s):
             with contextlib.suppress(Exception):
-                on_update(snapshot(study, target=target, n_trials=n_trials))  # type: ignore[misc]
+                on_update(snapshot(study, target=target, n_trials=n_trials, started=started))  # type: ignore[misc]
 
     thread = threading.Thread(target=view, daemon=True, name="tune-view") if on_update else None
     if thread:
@@ -288,17 +296,17 @@ def _run_here(spec: TuneWorkerSpec, *, study: optuna.Study, target: Target, n_tr
         if thread:
             thread.join(timeout=5)
         if on_update:
-            on_update(snapshot(study, target=target, n_trials=n_trials))
+            on_update(snapshot(study, target=target, n_trials=n_trials, started=started))
 
 
 def _run_spawned(specs: Sequence[TuneWorkerSpec], *, study: optuna.Study, target: Target, n_trials: int | None,
-                 on_update: Callable[[TuneSnapshot], None] | None, poll_s: float) -> None:
+                 on_update: Callable[[TuneSnapshot], None] | None, poll_s: float, started: float) -> None:
     procs = w.spawn(worker_main, [(s,) for s in specs], name="i2ploc-tune")
 
     def tick(alive: list[bool]) -> None:
         if on_update:
             with contextlib.suppress(Exception):
-                on_update(snapshot(study, target=target, n_trials=n_trials))
+                on_update(snapshot(study, target=target, n_trials=n_trials, started=started))
 
     try:
         w.supervise(procs, tick=tick, poll_s=poll_s)  # Ctrl-C: the workers release their trials
@@ -306,7 +314,7 @@ def _run_spawned(specs: Sequence[TuneWorkerSpec], *, study: optuna.Study, target
         for p in procs:
             p.join(timeout=w.JOIN_S)
         if on_update:
-            on_update(snapshot(study, target=target, n_trials=n_trials))
+            on_update(snapshot(study, target=target, n_trials=n_trials, started=started))
     dead = [p.exitcode for p in procs if p.exitcode not in (0, None)]
     if dead:
         log.warning("%d tuning worker(s) exited with an error (exit codes %s); their trials are retried "

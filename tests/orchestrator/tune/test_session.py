@@ -256,3 +256,19 @@ def test_a_set_is_a_search_of_its_own_on_the_changed_base(env: Path) -> None:
     assert load_study(path).rows["tuned"]["train.epochs"] == 2
     with pytest.raises(UserError, match="--set loss.temperature: a key the search space"):
         tn.targets(with_overrides(plain, {"loss.temperature": 0.1}))
+
+
+def test_the_live_views_clock_runs_from_the_start_of_the_session_and_optuna_stays_quiet(
+        env: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]) -> None:
+    """A snapshot is taken at every poll: each carries the session's start, not its own creation
+    time (the view's clock read 0 s after 45 s); resuming logs no Optuna INFO line into the view."""
+    path = write_study(env, name="clk", n_trials=2, epochs=3, pruner="none")
+    monkeypatch.setenv("I2PLOC_TEST_EPOCH_S", "0.2")
+    snaps: list[tn.TuneSnapshot] = []
+    t0 = time.time()
+    tn.run_tune(load_study(path), run_fn=RUN_FN, on_update=snaps.append, poll_s=0.1)
+    assert len(snaps) >= 3
+    assert len({s.started for s in snaps}) == 1 and t0 <= snaps[0].started <= t0 + 10
+    assert time.time() - snaps[-1].started >= 1.0  # 2 trials x 3 epochs x 0.2 s: the clock moved
+    tn.run_tune(load_study(path), run_fn=RUN_FN, n_trials=3)  # resumes the existing Optuna study
+    assert "Using an existing study" not in capfd.readouterr().err
