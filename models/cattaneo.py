@@ -44,6 +44,10 @@ class VGGTeacher(nn.Module):
             if stage < 4:
                 layers.append(nn.MaxPool2d(2, 2))
         self.features = nn.Sequential(*layers[:-1])  # cut before conv5_3's ReLU
+        for m in self.features:  # torchvision's VGG init: PyTorch's default shrinks 13 stacked convs to ~0
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                nn.init.zeros_(m.bias)
         self.image_size = tuple(image_size)
         self.grid_size = (image_size[0] // 16, image_size[1] // 16)
         self.has_cls = False

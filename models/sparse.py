@@ -15,7 +15,11 @@ Both agree with `torch.nn.functional.conv3d` on the densified grid at their outp
 (tests/models/test_sparse.py). Weights are stored (taps, C_in, C_out), taps in (dz, dy, dx)
 order, no bias (a BatchNorm follows every such convolution in both KITTI baselines).
 
-PyPI's `spconv` 2.3.8 (CPU wheel) was checked as the alternative: see README "Baselines".
+Why not PyPI's `spconv` (the VXP code's library): its 2.3.8 CPU wheel (cp311) installs and runs
+SubMConv3d / SparseConv3d here on torch 2.14 (checked outside the project's venv), but its GPU
+wheels stop at CUDA 12.6 (`spconv-cu126`; none for the cu130 torch of this project), and it adds
+a compiled stack (cumm, pccm, ccimport) that one build per CUDA version must match. This module
+runs the same on any device torch runs on, with identical numbers to dense conv3d.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from timm.models.vision_transformer import VisionTransformer
@@ -133,11 +133,19 @@ class VXPLidar(nn.Module):
         return VoxelFeatures(tokens=tokens, scores=None, has_cls=False, grid=None, pool_mask=pool, mask=mask,
                              cells=extra[..., :2].long(), depth=extra[..., 2], in_image=in_image)
 
-    def forward_head(self, feats: TowerFeatures) -> TowerOutput:
-        return self.head(feats)
+    def forward_head(self, feats: TowerFeatures) -> VoxelOutput:
+        out = self.head(feats)
+        return VoxelOutput(**{f.name: getattr(out, f.name) for f in fields(TowerOutput)}, voxels=feats)
 
-    def forward(self, neighborhoods: Tensor, centers: Tensor) -> TowerOutput:
+    def forward(self, neighborhoods: Tensor, centers: Tensor) -> VoxelOutput:
         return self.forward_head(self.forward_features(neighborhoods, centers))
+
+
+@dataclass
+class VoxelOutput(TowerOutput):
+    """The student's output with its voxel features, which the local alignment stage reads."""
+
+    voxels: VoxelFeatures | None = None
 
 
 def vxp_towers(*, image_size: tuple[int, int], patch_size: int, dim: int, depth: int, heads: int, mlp_ratio: float,

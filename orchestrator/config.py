@@ -122,7 +122,7 @@ class TrainConfig(Section):
     gamma_point: float | None = Field(None, gt=0, le=1)
     # A family's published optimisation (TRAIN_RECIPES below), applied by resolve_config over the
     # preset and under every explicit key; None: the preset's own.
-    recipe: Literal["ae_spherical", "saliencyi2ploc"] | None = None
+    recipe: Literal["ae_spherical", "saliencyi2ploc", "cattaneo", "vxp"] | None = None
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 where it was measured faster
     seed: int = 0
     max_minutes: float | None = Field(None, gt=0)  # wall-clock budget: no epoch starts that would end past it
@@ -184,6 +184,15 @@ class RunConfig(Strict):
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
 
+    @model_validator(mode="after")
+    def _staged_recipe_fits_the_family(self) -> RunConfig:
+        # the staged recipes train a teacher and a student: only their own family has those towers
+        staged = {"cattaneo", "vxp"}
+        if self.train.recipe in staged and self.model.family != self.train.recipe:
+            raise ValueError(f"train.recipe={self.train.recipe} trains model.family={self.train.recipe}'s teacher "
+                             f"and student, not model.family={self.model.family}")
+        return self
+
 
 # Training / data defaults per preset (model sizes: models.config.MODEL_PRESETS).
 _RUN_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -227,6 +236,12 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {
         "train.point_optimizer": "adam", "train.lr_point": 1e-4, "train.weight_decay_point": 0.0,
         "train.step_size_point": 2, "train.gamma_point": 0.8,
     },
+    # Cattaneo et al. and VXP (METHOD.md section 9): staged, teacher then student (orchestrator/train/stages.py
+    # sets each stage's frozen tower, loss and Adam rate per epoch); here the optimiser they share.
+    "cattaneo": {"train.optimizer": "adam", "train.weight_decay": 1e-6, "train.weight_decay_aggregator": 1e-6,
+                 "train.warmup_epochs": 0, "train.point_optimizer": "shared"},
+    "vxp": {"train.optimizer": "adam", "train.weight_decay": 1e-6, "train.weight_decay_aggregator": 1e-6,
+            "train.warmup_epochs": 0, "train.point_optimizer": "shared"},
     # SaliencyI2PLoc [paper] (section 7): the paper preset's optimisation, for a row at another preset.
     "saliencyi2ploc": {f"train.{key}": TrainConfig.model_fields[key].default for key in (
         "optimizer", "momentum", "dampening", "lr_image", "lr_point", "lr_aggregator", "weight_decay",

@@ -57,6 +57,7 @@ from orchestrator.train.encode import evaluate_model, make_loader, prefixed
 from orchestrator.train.numerics import apply_threads
 from orchestrator.train.optim import GroupSpec, Optimizers, build_optimizer, scheduled_lr
 from orchestrator.train.precision import TrainForward, resolve_device, resolve_precision
+from orchestrator.train.stages import StagePlan, check_resumed, stage_plan
 from orchestrator.weights import build_model
 
 log = logging.getLogger(__name__)
@@ -132,6 +133,7 @@ def train(
     model = build_model(cfg.model).to(dev)  # initial weights are a function of the seed
     loss_fn = build_loss(cfg.loss).to(dev)
     optimizer, specs = build_optimizer(model=model, loss=loss_fn, train=tc)
+    plan = stage_plan(recipe=tc.recipe, epochs=tc.epochs)  # staged recipes: per epoch a tower, a loss, a rate
     train_set = train_items(datasets.train, cfg=cfg)
     n_batches = len(train_set) // tc.batch_size  # drop_last: InfoNCE needs >= 2 pairs per batch
     if n_batches == 0:
@@ -155,6 +157,8 @@ def train(
         elapsed_before = float(ckpt.get("elapsed_s", 0.0))
         set_rng_state(ckpt["rng"])
         partial = dict(ckpt["partial"]) if ckpt.get("partial") else None
+        if plan is not None:  # the same stage split, else the config changed under the checkpoint
+            check_resumed(plan, ckpt.get("stages"), epoch=start_epoch + 1)
         where = f" inside epoch {partial['epoch']} after {partial['batches']} batches" if partial else ""
         log.info("resuming from %s at epoch %d%s (step %d)", run_dir / "last.pt", start_epoch, where, step)
     stop_hook = checkpoint_hook or (lambda path, stopping: None)
@@ -167,6 +171,7 @@ def train(
             "epoch": epoch, "rng": rng_state(), "best_metric": best_metric, "best_epoch": best_epoch,
             "history": history, "mlflow_run_id": tracker.run_id, "elapsed_s": elapsed_before + time.monotonic() - t0,
             "partial": in_epoch,
+            "stages": plan.state(epoch + 1) if plan is not None else None,  # the stage the run goes on in
         }
 
     def save_resumable_checkpoint(epoch: int, *, in_epoch: dict[str, Any] | None = None) -> None:
@@ -235,7 +240,7 @@ def train(
                 model=model, loss_fn=loss_fn, optimizer=optimizer, specs=specs, cfg=cfg, train_set=train_set,
                 epoch=epoch, step=step, n_batches=n_batches, warmup_steps=warmup_steps, total_steps=total_steps,
                 device=dev, forward=forward, tracker=tracker, progress=progress, carry=carry, on_stop=on_stop,
-                step_callback=step_callback,
+                step_callback=step_callback, plan=plan,
             )
             train_time = time.monotonic() - t_epoch + (float(carry.get("train_s", 0.0)) if carry else 0.0)
             metrics = validate(epoch)
@@ -281,16 +286,18 @@ def _train_epoch(
     cfg: RunConfig, train_set: Any, epoch: int, step: int, n_batches: int, warmup_steps: int, total_steps: int,
     device: torch.device, forward: TrainForward, tracker: RunTracker, progress: Progress,
     carry: Mapping[str, Any] | None = None, on_stop: Callable[[dict[str, Any]], None] | None = None,
-    step_callback: StepCallback | None = None,
+    step_callback: StepCallback | None = None, plan: StagePlan | None = None,
 ) -> tuple[int, float]:
     """One epoch; returns (optimiser steps so far, the epoch's mean loss). `carry`: the state a stop
     saved in this epoch (batches done, loss sums): those batches are skipped, the sums go on."""
     tc = cfg.train
     model.train()
+    if plan is not None:  # a staged recipe: freeze the tower this epoch's stage does not train
+        plan.enter(model, epoch)
     # The order of epoch e depends only on (seed, e): resuming at an epoch boundary sees the same batches.
     if hasattr(train_set, "set_epoch"):
         train_set.set_epoch(epoch)  # triplet tuples: drawn afresh each epoch, as a function of (seed, epoch)
-    loss_terms = getattr(loss_fn, "terms", LOSS_TERMS)
+    loss_terms = plan.terms(epoch) if plan is not None else getattr(loss_fn, "terms", LOSS_TERMS)
     done = int(carry["batches"]) if carry else 0
     loader = make_loader(train_set, batch_size=tc.batch_size, shuffle=True, seed=tc.seed * 100_003 + epoch,
                          workers=cfg.data.workers, drop_last=True, skip=done * tc.batch_size)
@@ -307,14 +314,17 @@ def _train_epoch(
         in_step = i % tc.grad_accum
         if in_step == 0:
             for group, spec in zip(optimizer.param_groups, specs, strict=True):
-                group["lr"] = scheduled_lr(spec, train=tc, step=step, steps_per_epoch=math.ceil(n_batches / tc.grad_accum),
+                group["lr"] = plan.lr(epoch) if plan is not None else scheduled_lr(spec, train=tc, step=step, steps_per_epoch=math.ceil(n_batches / tc.grad_accum),
                                            warmup_steps=warmup_steps, total_steps=total_steps)
         # Triplet tuples (B, 2 + negatives, ...) go through the model as one flat batch; the loss regroups them.
         inputs = [batch[k].flatten(0, 1) if batch["image"].ndim == 5 else batch[k]
                   for k in ("image", "neighborhoods", "centers")]
         img, pc = forward(*(x.to(device) for x in inputs))  # the run's precision
         # The loss in fp32: the relation terms and the softmax are sensitive to bf16 rounding.
-        terms = loss_fn(img.descriptor.float(), pc.descriptor.float())
+        if plan is not None:
+            terms = plan.loss(img=img, pc=pc, positions=batch["position"].to(device), epoch=epoch)
+        else:
+            terms = loss_fn(img.descriptor.float(), pc.descriptor.float())
         total = terms["total"]
         if not torch.isfinite(total):
             values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
@@ -339,6 +349,8 @@ def _train_epoch(
                 metrics = {f"train/{'loss' if k == 'total' else k}": float(terms[k].detach()) for k in loss_terms}
                 metrics.update({f"train/lr_{g['name']}": g["lr"] for g in optimizer.param_groups})
                 metrics["train/samples_per_s"] = rate
+                if plan is not None:
+                    metrics["train/stage"] = plan.index_at(epoch)
                 if loss_fn.log_temperature is not None:
                     metrics["train/temperature"] = float(loss_fn.temperature)
                 tracker.log_metrics(metrics, step=step)

@@ -79,3 +79,40 @@ def test_triplet_loss_on_a_split_without_tuples_is_one_error_line_and_writes_not
                      "--set", "train.batch_size=2", "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert_one_error_line(res, code=2, needle="loss.kind=triplet: 0 of 6 train frames")
     assert not (tmp_path / "run").exists() and not (tmp_path / "mlruns").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("family", "epochs"), [("cattaneo", 2), ("vxp", 3)])
+def test_staged_recipe_trains_each_stage_through_the_runner(family: str, epochs: int,
+                                                            tmp_path_factory: pytest.TempPathFactory,
+                                                            tmp_path: Path) -> None:
+    import torch
+
+    world = train_world.memo_world(tmp_path_factory)
+    over = {"data.path": str(world), "data.num_points": 512, "model.family": family, "model.group_size": 1,
+            "model.point_tokens": 512, "train.recipe": family, "train.batch_size": 4, "train.epochs": epochs,
+            "data.color_jitter": 0.0, "data.augment_yaw": False, "eval.diagnostics": False}
+    cfg = resolve_config(preset="tiny", overrides=over)
+    assert cfg.train.optimizer == "adam" and cfg.train.warmup_epochs == 0
+    out = execute_run(cfg, run_dir=tmp_path / "run", experiment="test-baselines", run_name=f"staged-{family}")
+    assert out.status == "FINISHED", out.error
+    stages = [int(v) for _, v in tracking.metric_history(out.run_id, "train/stage")]
+    assert sorted(set(stages)) == list(range(epochs)) and stages == sorted(stages)  # one stage per epoch, in order
+    lrs = [v for _, v in tracking.metric_history(out.run_id, "train/lr_image")]
+    assert lrs[0] == pytest.approx(1e-5)  # the teacher's Adam rate, not the preset's
+    last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert last["stages"]["stage_name"] == ("student" if family == "cattaneo" else "global")
+    assert {"test/recall@1", "val/recall@1"} <= set(out.metrics)
+
+
+def test_paper_kitti_study_has_tab_3s_rows_with_their_recipes_and_references() -> None:
+    study = load_study(Path(__file__).resolve().parents[2] / "studies" / "paper-kitti.yaml")
+    first = {row: study.runs_of(row)[0].config for row in study.rows}
+    assert {row: (c.model.family, c.train.recipe) for row, c in first.items()} == {
+        "AE-Spherical": ("ae_spherical", "ae_spherical"), "Cattaneo": ("cattaneo", "cattaneo"),
+        "VXP": ("vxp", "vxp"), "SaliencyI2PLoc": ("saliencyi2ploc", None)}
+    assert {c.train.epochs for c in first.values()} == {4}  # the same budget for every row
+    ref = study.spec.reference.values
+    assert ref["VXP"] == {"recall@1": 41.01, "recall@5": 45.02, "recall@20": 63.00, "max_f1": 0.40}
+    assert ref["Cattaneo"]["recall@20"] == 44.79 and ref["SaliencyI2PLoc"]["max_f1"] == 0.49
+    assert ref["AE-Spherical"]["recall@1"] == 24.18
