@@ -251,10 +251,14 @@ def _check_outcome(study: Study, *, preempted: str, before: dict[str, str], case
     assert sorted(s for s, _ in logged) == list(range(EPOCHS + 1)), logged  # no epoch trained (logged) twice
     stopped_at = int(re.search(r"epoch=(\d+)", before[T.LAST_CHECKPOINT]).group(1))
     assert 1 <= stopped_at < EPOCHS, before[T.LAST_CHECKPOINT]
-    # its checkpoint came from the artifact store: the run folder it resumed in is another task's or
-    # another restart's, which never held it, and it went on from the epoch after the stop
-    dir_before, dir_after = before.get(T.RUN_DIR, "?"), after.data.tags.get(T.RUN_DIR, "?")
-    assert dir_before != dir_after, (dir_before, dir_after)
+    # its checkpoint came from the artifact store: it resumed in another task's or another restart's
+    # run folder, made after the stop (so it never held the checkpoint), and went on from the epoch
+    # after the stop. (The run_dir tag keeps naming the first folder.)
+    dir_before = before[T.RUN_DIR]
+    folders = {p.relative_to(study.ws).as_posix(): p for p in (study.ws / "runs").glob(f"*/{study.name}/{h}")}
+    assert dir_before in folders and len(folders) == 2, (dir_before, sorted(folders))
+    [dir_after] = [f for f in folders if f != dir_before]
+    assert (folders[dir_after] / "best.pt").is_file(), sorted(p.name for p in folders[dir_after].iterdir())
     # the task logs are readable progress: per-epoch lines from every task; the preempted run's
     # epochs each appear once, those after the stop in the log of the task that resumed it
     logs = study.logs()
