@@ -229,7 +229,7 @@ def render_script(spec: SubmitSpec) -> str:
     if spec.cpus_per_worker:
         directives.append(("--cpus-per-task", str(spec.cpus_per_worker), None))
     if spec.gpus_per_worker:
-        directives.append(("--gres", f"gpu:{spec.gpus_per_worker}", "the run trains on the first one"))
+        directives.append(("--gres", f"gpu:{spec.gpus_per_worker}", "the task's GPUs (a run trains on one)"))
     if spec.time:
         directives.append(("--time", spec.time, None))
     lines = [
