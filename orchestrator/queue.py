@@ -378,9 +378,24 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
 
     t0 = time.monotonic()
     clock = ActiveClock(run_dir / ACTIVE_FILE)
+
+    def hand_back(stop: BaseException) -> None:
+        clock.save()
+        if isinstance(stop, Preempted):
+            # Checkpointed after a step: hand the run back now, so that any worker (any host) resumes it.
+            trial = queue.storage.get_trial(job.trial_id)
+            if queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=PREEMPTED,
+                                  error=stop.reason, duration_s=time.monotonic() - t0):
+                queue.requeue(trial.user_attrs)
+            emit(WorkerEvent(kind="end", status=PREEMPTED, error=stop.reason, **ids))
+        else:  # Ctrl-C twice: the run resumes from its last checkpoint when the study is run again
+            queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=INTERRUPTED,
+                               duration_s=time.monotonic() - t0)
+            emit(WorkerEvent(kind="end", status=INTERRUPTED, **ids))
+
     try:
-        with w.heartbeat(queue.storage, job.trial_id, every=spec.heartbeat_s, native=queue.native,
-                         on_beat=clock.save):
+        with w.leased(queue.storage, job.trial_id, every=spec.heartbeat_s, native=queue.native,
+                      on_stop=hand_back, on_beat=clock.save):
             outcome = run_fn(
                 job.config,
                 run_dir=run_dir,
@@ -393,22 +408,6 @@ def _run_job(job: Job, *, spec: StudyWorkerSpec, queue: Queue, run_fn: Callable[
                 checkpoint_every_s=spec.checkpoint_every_s,
                 quiet=True,
             )
-    except Preempted as stopped:
-        # Checkpointed after a step: hand the run back now, so that any worker (any host) resumes it.
-        clock.save()
-        trial = queue.storage.get_trial(job.trial_id)
-        if queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=PREEMPTED,
-                              error=stopped.reason, duration_s=time.monotonic() - t0):
-            queue.requeue(trial.user_attrs)
-        emit(WorkerEvent(kind="end", status=PREEMPTED, error=stopped.reason, **ids))
-        raise
-    except KeyboardInterrupt:
-        clock.save()
-        queue.finish_trial(job.trial_id, state=TrialState.FAIL, outcome=INTERRUPTED,
-                           duration_s=time.monotonic() - t0)
-        emit(WorkerEvent(worker=spec.index, kind="end", row=job.row, seed=job.seed, config_hash=job.config_hash,
-                         status=INTERRUPTED))
-        raise
     except Exception as err:  # a bug in the run function: record it, the study goes on
         clock.save()
         log.exception("run %s (%s seed %d) raised", job.config_hash, job.row, job.seed)

@@ -25,8 +25,11 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1)
 _state: dict[str, Any] = {"reason": None, "signum": None, "at": 0.0}
 
 
-class Preempted(Exception):  # noqa: N818 (an event, not an error: the run is resumable)
-    """Training stopped on request after writing a resumable checkpoint (`last.pt`)."""
+class Preempted(BaseException):  # noqa: N818 (an event, not an error: the run is resumable)
+    """Training stopped on request after writing a resumable checkpoint (`last.pt`).
+
+    A BaseException, like KeyboardInterrupt: no `except Exception` on the way up (a run function's
+    error handling, a best-effort block) may take it for a failure."""
 
     def __init__(self, reason: str) -> None:
         super().__init__(reason)

@@ -151,6 +151,23 @@ def heartbeat(storage: Any, trial_id: int, *, every: float, native: bool,
         thread.join(timeout=5)
 
 
+@contextlib.contextmanager
+def leased(storage: Any, trial_id: int, *, every: float, native: bool,
+           on_stop: Callable[[BaseException], None], on_beat: Callable[[], None] | None = None) -> Iterator[None]:
+    """The one way both workers run a trial they leased: its lease kept alive (`heartbeat`) while the
+    block runs; a stop inside it (a signal's `Preempted`, a second Ctrl-C's KeyboardInterrupt) calls
+    `on_stop(exc)`, which hands the trial back (the study queue re-queues its run, the tuner marks it
+    released for a retry), then propagates so that the worker stops taking work."""
+    from orchestrator.stop import Preempted
+
+    with heartbeat(storage, trial_id, every=every, native=native, on_beat=on_beat):
+        try:
+            yield
+        except (Preempted, KeyboardInterrupt) as stop:
+            on_stop(stop)
+            raise
+
+
 def is_stale(t: FrozenTrial, *, host: str, grace_s: float, now: float | None = None) -> bool:
     """A RUNNING trial whose worker is gone (pid dead on this host) or silent past the grace period."""
     if t.state != TrialState.RUNNING:

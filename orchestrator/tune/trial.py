@@ -235,7 +235,12 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
     outcome_state, error = COMPLETE, None
     base_tags = {T.KIND: T.TRIAL_KIND, T.STUDY: target.study.name, T.ROW: target.row, T.TUNE_STUDY: target.name,
                  T.TRIAL_KEY: key, **{f"{T.PARAM_PREFIX}{k}": str(v) for k, v in params.items()}}
-    with w.heartbeat(oa.storage_of(study), oa.trial_id(trial), every=spec.heartbeat_s, native=qs.heartbeat_s is not None):
+    def release(stop: BaseException) -> None:
+        # Interrupted, not failed: the next session (or a live worker) retries it from its checkpoint.
+        _finish(study, trial, state=TrialState.FAIL, attrs={A_OUTCOME: RELEASED})
+
+    with w.leased(oa.storage_of(study), oa.trial_id(trial), every=spec.heartbeat_s,
+                  native=qs.heartbeat_s is not None, on_stop=release):
         for si, seed in enumerate(tune.seeds):
             try:
                 cfg = trial_config(target.base, params=params, seed=seed, source=f"{target.name} trial {trial.number}")
@@ -268,10 +273,6 @@ def run_trial(study: optuna.Study, trial: Trial, *, target: Target, qs: QueueSto
                 out = run_fn(cfg, run_dir=run_dir, experiment=target.study.name,
                              run_name=f"trial {trial.number} {target.row} seed={seed}", tags=tags,
                              parent_run_id=spec.parent_run_id, epoch_callback=on_epoch, quiet=True)
-            except (KeyboardInterrupt, Preempted):
-                # Interrupted, not failed: the next session (or a live worker) retries it from its checkpoint.
-                _finish(study, trial, state=TrialState.FAIL, attrs={A_OUTCOME: RELEASED})
-                raise
             except Exception as err:  # a bug in the run function: the search goes on
                 log.exception("trial %d raised", trial.number)
                 outcome_state, error = FAIL, f"{type(err).__name__}: {err}"
