@@ -200,7 +200,10 @@ def _open_tracker(cfg: RunConfig, *, run_dir: Path, experiment: str, run_name: s
     previous = read_run_id(run_dir)
     if previous and tracking.get_run(previous) is not None:
         log.info("continuing MLflow run %s", previous)
-        return tracking.reopen_run(run_id=previous)
+        tracker = tracking.reopen_run(run_id=previous)
+        # the folder it goes on in (another host's, after a move): where best.pt is from now on
+        tracker.set_tags({RUN_DIR_TAG: portable_path(run_dir, root=project_root())})
+        return tracker
     dev = resolve_device(device)
     precision = resolve_precision(cfg.train.precision, device=dev)
     all_tags = {T.CONFIG_HASH: config_hash(cfg), T.PRESET: cfg.preset,
