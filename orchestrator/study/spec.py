@@ -284,19 +284,60 @@ def add_row(path: Path, *, row: str, overrides: Mapping[str, Any], comment: str 
     from ruamel.yaml.comments import CommentedMap
 
     rt = _round_trip()
-    doc = rt.load(path.read_text(encoding="utf-8"))
+    original = path.read_text(encoding="utf-8")
+    doc = rt.load(original)
     rows = doc["rows"]
     entry = CommentedMap((k, _plain(v)) for k, v in overrides.items())
     entry.fa.set_flow_style()
-    rows[row] = entry
-    if comment:
-        rows.yaml_set_comment_before_after_key(row, before=comment, indent=_indent(rows))
-    buf = io.StringIO()
-    rt.dump(doc, buf)
-    text = buf.getvalue()
+    text = _insert_row_text(original, rows=rows, row=row, entry=entry, comment=comment, rt=rt)
+    if text is None:  # a layout the text insertion cannot place: ruamel's own dump (re-formats the rows)
+        rows[row] = entry
+        if comment:
+            rows.yaml_set_comment_before_after_key(row, before=comment, indent=_indent(rows))
+        buf = io.StringIO()
+        rt.dump(doc, buf)
+        text = buf.getvalue()
     if check is not None:
         check(text)  # raises: nothing is written
     atomic_write(path, text)
+    return text
+
+
+def _insert_row_text(original: str, *, rows: Any, row: str, entry: Any, comment: str | None, rt: Any) -> str | None:
+    """The file with one line `  row: {...}` added after the last line of its `rows` block, every
+    existing byte kept (a dump would re-space the user's hand-aligned rows). None when the layout
+    is not a block mapping of rows (then the caller dumps), or the result does not read back."""
+    import yaml
+
+    keys = list(rows)
+    if not keys or rows.fa.flow_style():
+        return None
+    indent = _indent(rows)
+    lines = original.splitlines(keepends=True)
+    last = int(rows.lc.key(keys[-1])[0])  # 0-based line of the last row's key
+    end = last + 1
+    while end < len(lines):  # the last row's value may go on over more indented lines
+        stripped = lines[end].strip()
+        width = len(lines[end]) - len(lines[end].lstrip(" "))
+        if stripped and width <= indent:
+            break
+        end += 1
+    while end > last + 1 and not lines[end - 1].strip():  # blank lines stay after the new row
+        end -= 1
+    one = io.StringIO()
+    rt.dump({row: entry}, one)
+    body = "".join(" " * indent + ln + "\n" for ln in one.getvalue().splitlines())
+    note = "".join(" " * indent + "# " + c + "\n" for c in (comment or "").splitlines()) if comment else ""
+    if end > 0 and not lines[end - 1].endswith("\n"):
+        lines[end - 1] += "\n"
+    text = "".join(lines[:end]) + note + body + "".join(lines[end:])
+    try:
+        new_rows = yaml.safe_load(text)["rows"]
+        old_rows = yaml.safe_load(original)["rows"]
+    except Exception:
+        return None
+    if list(new_rows) != [*old_rows, row] or any(new_rows[k] != old_rows[k] for k in old_rows):
+        return None
     return text
 
 

@@ -181,3 +181,30 @@ def test_add_row_refuses_and_writes_nothing(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no"):
         add_row(path, row="c", overrides={"loss.euc_weight": 3}, check=refuse)
     assert path.read_text() == COMMENTED and [p.name for p in tmp_path.iterdir()] == ["t.yaml"]  # no temp file left
+
+
+def test_add_row_keeps_hand_aligned_rows_byte_for_byte(tmp_path: Path) -> None:
+    """`tune best --write-row` adds one line; the user's alignment, comments and the sections after
+    `rows` stay exactly as written (a ruamel dump re-spaced the flow mappings)."""
+    from orchestrator.study.spec import add_row
+
+    text = (
+        "name: aligned\n"
+        "base: {preset: tiny}\n"
+        "seeds: [0, 1]\n"
+        "baseline: none\n"
+        "rows:\n"
+        "  none:         {model.saliency: false, loss.euc_weight: 0,   loss.hyp_weight: 0}   # baseline\n"
+        "  Attn+Euc+Hyp: {model.saliency: true,  loss.euc_weight: 1,   loss.hyp_weight: 2}\n"
+        "\n"
+        "# the search\n"
+        "tune: {space: {loss.euc_weight: {low: 0.1, high: 10, log: true}}, n_trials: 4}\n"
+    )
+    path = tmp_path / "aligned.yaml"
+    path.write_text(text)
+    out = add_row(path, row="tuned", overrides={"loss.euc_weight": 2.5}, comment="tuned by tune best")
+    lines = out.splitlines()
+    assert [ln for ln in lines if "tuned" not in ln] == text.splitlines()  # every old line, unchanged, in order
+    i = lines.index("  Attn+Euc+Hyp: {model.saliency: true,  loss.euc_weight: 1,   loss.hyp_weight: 2}")
+    assert lines[i + 1:i + 3] == ["  # tuned by tune best", "  tuned: {loss.euc_weight: 2.5}"]
+    assert path.read_text() == out
