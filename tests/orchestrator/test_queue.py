@@ -136,6 +136,19 @@ def test_sync_enqueues_only_what_is_missing(ws: Path) -> None:
     assert queue.sync(runs, finished=set(), retry_failed=True) == 1  # the others are already waiting
 
 
+def test_a_launch_counts_only_its_own_runs_in_a_queue_shared_with_another_set(ws: Path) -> None:
+    """The live view's header counted the queue's trials of every --set variant (`done 12 of 4`)."""
+    _write_study(ws, epochs=1)
+    plain = load_study("qt")
+    variant = with_overrides(plain, {"train.epochs": 2})
+    queue = q.Queue(open_storage(None, study="qt"), study="qt")
+    queue.sync(plain.unique_runs(), finished=set(), retry_failed=True)
+    queue.sync(variant.unique_runs(), finished=set(), retry_failed=True)
+    mine = {r.config_hash for r in variant.unique_runs()}
+    assert queue.counts()["pending"] == 2 * len(mine)
+    assert queue.counts(only=mine) == {"done": 0, "running": 0, "pending": len(mine), "failed": 0}
+
+
 def test_joining_workers_do_not_retry_failed_runs_but_a_new_launch_does(ws: Path) -> None:
     _write_study(ws, epochs=1)
     runs = load_study("qt").unique_runs()[:1]
