@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from orchestrator.cli import study as study_cli
+from orchestrator.cli import live
 from orchestrator.cli.common import (
     WORLD_STAMP,
     DevicesOpt,
@@ -73,7 +73,7 @@ def demo(
         # (data loading runs in the training process: data.workers is 0 in the demo).
         workers = max(1, min(2, q.cpu_threads(1)))
     try:
-        study_cli.launch(DEMO_STUDY, workers=workers, devices=devices, storage=None, quiet=quiet, launch="run",
+        live.launch(DEMO_STUDY, workers=workers, devices=devices, storage=None, quiet=quiet, launch="run",
                          set_=set_)
     finally:
         table = rp.build_report(study)

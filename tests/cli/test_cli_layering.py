@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 CLI = Path(__file__).resolve().parents[2] / "orchestrator" / "cli"
-SHARED = {"common", "main", "__init__"}  # not commands: the shared helpers and the entry point
+SHARED = {"common", "live", "main", "__init__"}  # not commands: the shared helpers and the entry point
 COMMANDS = sorted(p.stem for p in CLI.glob("*.py") if p.stem not in SHARED)
 
 
@@ -28,11 +28,7 @@ def cli_imports(path: Path) -> set[str]:
     return found
 
 
-@pytest.mark.parametrize("module", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=(
-        "demo runs the study through cli/study.py's launch (the live view, being reworked for item 13 by "
-        "the lead): moving it below the commands is left to that change"))) if m == "demo" else m
-    for m in COMMANDS])
+@pytest.mark.parametrize("module", COMMANDS)
 def test_a_command_module_imports_no_other_command_module(module: str) -> None:
     others = cli_imports(CLI / f"{module}.py") & set(COMMANDS)
     assert not others, f"orchestrator/cli/{module}.py imports the command module(s) {sorted(others)}"
