@@ -49,6 +49,7 @@ from orchestrator.uri import (  # noqa: E402
     sqlite_path,
     tracking_uri,
 )
+from orchestrator.util import fsync_folder, pid_alive  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -275,7 +276,7 @@ def _create_store(db: Path, *, replace: bool = False) -> None:
             except OSError:  # a file system without hard links
                 if not db.exists():
                     os.replace(tmp, db)
-        _fsync_folder(db.parent)
+        fsync_folder(db.parent)
     finally:
         _remove_temp(tmp)
 
@@ -293,35 +294,12 @@ def _remove_stale_stores(db: Path) -> None:
     for tmp in db.parent.glob(f".{db.name}{_CREATING}{_host()}-*"):
         pid = tmp.name.rpartition("-")[2] if not tmp.name.endswith("-journal") else \
             tmp.name.removesuffix("-journal").rpartition("-")[2]
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not pid_alive(int(pid)):
             tmp.unlink(missing_ok=True)
 
 
 def _host() -> str:
     return "".join(c if c.isalnum() else "_" for c in platform.node()) or "host"
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _fsync_folder(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _artifact_location(uri: str, experiment: str) -> str | None:

@@ -74,3 +74,33 @@ def atomic_write(path: Path, data: str | bytes | Callable[[IO[bytes]], None], *,
         with atomic_open(path, "wb", public=public) as fh:
             data(fh)
     return Path(path)
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename or a new name in `folder` durable (or a power cut can bring back the old name)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this host exists and is not a zombie (a killed child its parent has not reaped)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # exists, belongs to someone else
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+

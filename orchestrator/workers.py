@@ -44,6 +44,7 @@ from optuna.exceptions import UpdateFinishedTrialError
 from optuna.trial import FrozenTrial, TrialState
 
 from orchestrator import optuna_access as oa
+from orchestrator.util import pid_alive  # noqa: F401 (w.pid_alive: what callers of the lease machinery use)
 
 log = logging.getLogger(__name__)
 
@@ -181,20 +182,6 @@ def is_stale(t: FrozenTrial, *, host: str, grace_s: float, now: float | None = N
     if attrs.get(A_HOST) == host:
         return not pid_alive(int(attrs[A_PID]))
     return now - float(attrs.get(A_BEAT, 0.0)) > grace_s
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # exists, belongs to someone else
-    try:  # a killed child that its parent has not reaped yet is a zombie: gone for our purpose
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
 
 
 def release_stale(study: Any, *, host: str, grace_s: float) -> list[FrozenTrial]:

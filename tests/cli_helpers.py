@@ -96,3 +96,15 @@ def make_prepared(root: Path, *, frames: int = 6, image_hw: tuple[int, int] = (1
     return root
 
 
+def group_pids(pgid: int) -> list[int]:
+    """Live (not zombie) processes of a process group (what a stopped launcher must not leave behind)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from orchestrator.util import atomic_write
+from orchestrator.util import atomic_write, fsync_folder
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def save_atomic(obj: Mapping[str, Any], path: Path) -> None:
         raise CheckpointWriteError(err.errno, f"could not write checkpoint {path}: {err.strerror or err}") from err
     except RuntimeError as err:  # torch's zip writer wraps the OSError of a full disk
         raise CheckpointWriteError(None, f"could not write checkpoint {path}: {err}") from err
-    _fsync_dir(path.parent)
+    fsync_folder(path.parent)  # the rename itself must reach the disk too
 
 
 def save_resumable(obj: Mapping[str, Any], run_dir: Path) -> Path:
@@ -83,20 +83,6 @@ def load_resumable(run_dir: Path) -> dict[str, Any] | None:
     if tried:
         log.warning("no readable checkpoint in %s (%s): the run starts again from scratch", run_dir, "; ".join(tried))
     return None
-
-
-def _fsync_dir(folder: Path) -> None:
-    # The rename itself must reach the disk too, or a power cut can bring back the old name.
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

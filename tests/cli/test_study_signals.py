@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from cli_helpers import ENTRY_POINT, run_i2ploc
+from cli_helpers import ENTRY_POINT, group_pids, run_i2ploc
 
 from orchestrator import tags as T
 
@@ -37,18 +37,6 @@ def _project(project: Path, prepared: Path, *, name: str, epochs: int) -> dict[s
     (project / "studies" / f"{name}.yaml").write_text(STUDY.format(name=name, data=prepared, epochs=epochs))
     return {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{project / 'mlruns' / 'mlflow.db'}",
             "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
-
-
-def _group_pids(pgid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            out.append(int(stat.parent.name))
-    return out
 
 
 def _runs(project: Path, name: str):
@@ -85,12 +73,12 @@ def test_a_signal_to_the_launcher_checkpoints_the_runs_and_leaves_no_orphan(
         t0 = time.time()
         out, err = proc.communicate(timeout=60)
         deadline = time.time() + 30
-        while _group_pids(proc.pid) and time.time() < deadline:
+        while group_pids(proc.pid) and time.time() < deadline:
             time.sleep(0.2)
-        assert not _group_pids(proc.pid), "worker processes outlived the launcher"
+        assert not group_pids(proc.pid), "worker processes outlived the launcher"
         assert time.time() - t0 < 30
     finally:
-        for pid in _group_pids(proc.pid):
+        for pid in group_pids(proc.pid):
             os.kill(pid, signal.SIGKILL)
     assert proc.returncode == code, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
@@ -128,11 +116,11 @@ def test_ctrl_c_of_a_study_run_exits_130_with_one_line(project: Path, prepared: 
         os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the whole foreground group
         out, err = proc.communicate(timeout=60)
         deadline = time.time() + 30
-        while _group_pids(proc.pid) and time.time() < deadline:
+        while group_pids(proc.pid) and time.time() < deadline:
             time.sleep(0.2)
-        assert not _group_pids(proc.pid)
+        assert not group_pids(proc.pid)
     finally:
-        for pid in _group_pids(proc.pid):
+        for pid in group_pids(proc.pid):
             os.kill(pid, signal.SIGKILL)
     assert proc.returncode == 130, err
     lines = [ln for ln in err.splitlines() if ln.strip()]

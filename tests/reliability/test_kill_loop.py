@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from cli_helpers import ENTRY_POINT, make_prepared, run_i2ploc
+from cli_helpers import ENTRY_POINT, group_pids, make_prepared, run_i2ploc
 
 from orchestrator import tags as T
 from orchestrator import tracking
@@ -129,26 +129,13 @@ def _wait_for(launch: Launch, ws: Path, ready: Callable[[View], bool], *, phase:
     raise AssertionError(f"phase {phase!r} not reached within {PHASE_TIMEOUT_S} s:\n{launch.tail()}")
 
 
-def _group_alive(pgid: int) -> list[int]:
-    """Live (not zombie) processes of the process group."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            out.append(int(stat.parent.name))
-    return out
-
-
 def _kill(launch: Launch) -> float:
     """SIGKILL to the launcher and its workers at once; returns when none of them runs any more."""
     t = time.time()
     os.killpg(launch.proc.pid, signal.SIGKILL)
     launch.proc.wait(timeout=60)
     deadline = time.time() + 60
-    while _group_alive(launch.proc.pid):
+    while group_pids(launch.proc.pid):
         assert time.time() < deadline, f"processes of group {launch.proc.pid} survive SIGKILL"
         time.sleep(0.1)
     return t
