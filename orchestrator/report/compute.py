@@ -145,6 +145,7 @@ class Report:
     f1_definition: str | None = None  # the runs' max F1 definition ("mixed" when they disagree)
     design: Design | None = None  # the power of the planned design on the compared metric
     no_positive: str | None = None  # the runs' eval.no_positive ("mixed" when they disagree)
+    precisions: tuple[str, ...] = ()  # the precisions the runs trained in (their i2ploc.precision tags)
     family: str = ""  # what Holm corrects over when wider than this table's rows (e.g. rows x sequences)
 
     @property
@@ -316,7 +317,8 @@ def compute_report(
     report = Report(study=study.name, description=study.spec.description, baseline=baseline, metrics=metrics,
                     rows=tuple(rows), reference_source=ref.source if ref else None, scope=scope,
                     f1_definition=f1_definition,
-                    no_positive=policies.pop() if len(policies) == 1 else ("mixed" if policies else None))
+                    no_positive=policies.pop() if len(policies) == 1 else ("mixed" if policies else None),
+                    precisions=tuple(sorted({r.tags[tags.PRECISION] for r in results if r.tags.get(tags.PRECISION)})))
     report = replace(report, design=design_of(report, row_runs=row_runs, comparisons=len(compared)))
     return replace(report, notes=tuple(table_notes(report, results=results)))
 
@@ -478,6 +480,9 @@ def table_notes(report: Report, *, results: Sequence[RunResult]) -> list[str]:
     if report.no_positive is not None and metric and parse_metric(metric).base.startswith("recall@"):
         notes.append(f"no positive: {NO_POSITIVE_POLICIES.get(report.no_positive, report.no_positive)} "
                      f"(eval.no_positive={report.no_positive})")
+    if report.precisions:  # the same table on every CPU needs the same arithmetic (bf16 vs fp32 differ)
+        notes.append("trained in " + " and ".join(report.precisions)
+                     + (" (mixed: rows are not comparable)" if len(report.precisions) > 1 else ""))
     single = [r.name for r in report.rows if r.seeds == 1]
     if single:
         notes.append(f"† = one finished seed ({', '.join(single)}): seed variance is not accounted for in its "

@@ -413,3 +413,16 @@ def test_the_notes_state_the_estimand_the_design_and_the_no_positive_policy(stud
     fail = [rp.RunResult(**{**r.__dict__, "no_positive": "fail"}) for r in _results(study)]
     assert "count as failures (the paper's denominator" in " ".join(rp.compute_report(study, results=fail,
                                                                                       n_boot=50).notes)
+
+
+def test_the_notes_say_which_precision_the_runs_trained_in(study: Study) -> None:
+    """The same study gives other numbers in bf16 and fp32: the table says which (and when mixed)."""
+    from orchestrator import tags
+
+    fp32 = rp.compute_report(study, results=_results(study, run_tags={tags.PRECISION: "fp32"}), n_boot=50)
+    assert "trained in fp32" in fp32.notes
+    mixed = _results(study, run_tags={tags.PRECISION: "fp32"})
+    mixed[0] = rp.RunResult(**{**mixed[0].__dict__, "tags": {tags.PRECISION: "bf16"}})
+    notes = rp.compute_report(study, results=mixed, n_boot=50).notes
+    assert "trained in bf16 and fp32 (mixed: rows are not comparable)" in notes
+    assert not any(n.startswith("trained in") for n in rp.compute_report(study, results=_results(study), n_boot=50).notes)
