@@ -37,6 +37,7 @@ def _cloud(b: int, n: int, *, seed: int = 0) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("family", ["cattaneo", "vxp"])
+@pytest.mark.slow  # ~5-15 s under load: the tiny VGG + sparse net forward and backward
 def test_tiny_shapes_gradients_and_interface(family: str) -> None:
     cfg = preset_model("tiny", family, group_size=1)
     torch.manual_seed(0)
