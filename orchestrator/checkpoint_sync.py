@@ -120,7 +120,8 @@ def _download_verified(run_id: str, *, tags: Mapping[str, str], run_dir: Path, c
             got[name] = path
         for name, path in got.items():
             os.replace(path, run_dir / name)
-    log.info("resuming run %s from its checkpoint in the artifact store (%s)", run_id, tags[T.LAST_CHECKPOINT])
+    # a warning: it is what a task's log must show about a run that moved hosts (workers log warnings)
+    log.warning("resuming run %s from its checkpoint in the artifact store (%s)", run_id, tags[T.LAST_CHECKPOINT])
     return True
 
 

@@ -202,8 +202,12 @@ class Queue:
 
     # ------------------------------------------------------------------ working
     def pop(self, *, worker: str) -> Job | None:
-        """Take one waiting trial (exactly one process gets each) and lease it to this process."""
-        for t in self.trials(states=(TrialState.WAITING,)):
+        """Take one waiting trial (exactly one process gets each) and lease it to this process. Runs
+        that were started before (a preempted or released run's next attempt) go first: their
+        checkpoints hold work already done, and a study ends sooner when they finish first."""
+        waiting = sorted(self.trials(states=(TrialState.WAITING,)),
+                         key=lambda t: (int(t.user_attrs.get(A_ATTEMPT, 1)) <= 1, t.number))
+        for t in waiting:
             try:
                 if not self.storage.set_trial_state_values(oa.trial_id(t), state=TrialState.RUNNING):
                     continue

@@ -319,6 +319,10 @@ def cpu_threads(workers: int) -> int:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:
         cores = os.cpu_count() or 1
+    # A Slurm task owns --cpus-per-task cores; without a CPU-binding plugin its affinity is the whole node.
+    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    if slurm.isdigit() and int(slurm) > 0:
+        cores = min(cores, int(slurm))
     return max(1, cores // max(1, workers))
 
 

@@ -149,6 +149,22 @@ def test_a_launch_counts_only_its_own_runs_in_a_queue_shared_with_another_set(ws
     assert queue.counts(only=mine) == {"done": 0, "running": 0, "pending": len(mine), "failed": 0}
 
 
+def test_a_handed_back_run_is_taken_before_runs_not_started_yet(ws: Path) -> None:
+    """A preempted run goes back in the queue; the next worker resumes it first (its checkpoint holds work)."""
+    _write_study(ws, epochs=1)
+    runs = load_study("qt").unique_runs()
+    queue = q.Queue(open_storage(None, study="qt"), study="qt")
+    queue.sync(runs, finished=set(), retry_failed=True)
+    first = queue.pop(worker="w0")
+    assert first is not None
+    attrs = queue.storage.get_trial(first.trial_id).user_attrs
+    assert queue.finish_trial(first.trial_id, state=TrialState.FAIL, outcome=q.PREEMPTED, error="SIGTERM")
+    queue.requeue(attrs)
+    again = queue.pop(worker="w1")
+    assert again is not None and again.config_hash == first.config_hash and again.number > first.number
+    assert queue.counts()["pending"] == len(runs) - 1 and queue.counts()["running"] == 1
+
+
 def test_joining_workers_do_not_retry_failed_runs_but_a_new_launch_does(ws: Path) -> None:
     _write_study(ws, epochs=1)
     runs = load_study("qt").unique_runs()[:1]

@@ -190,3 +190,11 @@ def test_a_spawned_worker_flushes_its_events_then_exits_without_the_interpreter_
     [failing] = w.spawn(workers_targets.raise_error, [(events,)], name="t")
     failing.join(timeout=60)
     assert failing.exitcode == 1  # an exception still takes the normal path
+
+
+def test_a_slurm_task_splits_its_own_cpus_not_the_nodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    cores = len(os.sched_getaffinity(0))
+    monkeypatch.setenv("SLURM_CPUS_PER_TASK", "1")
+    assert w.cpu_threads(1) == 1
+    monkeypatch.delenv("SLURM_CPUS_PER_TASK")
+    assert w.cpu_threads(1) == cores
