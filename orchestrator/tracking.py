@@ -43,6 +43,7 @@ from orchestrator import tags as T  # noqa: E402
 from orchestrator.errors import UserError  # noqa: E402
 from orchestrator.uri import (  # noqa: E402
     SQLITE_PREFIX,
+    absolute,
     artifact_root,
     check_tracking_uri,
     is_remote,
@@ -93,7 +94,9 @@ def client(uri: str | None = None) -> MlflowClient:
     seconds (check_reachable), and a local SQLite store is created atomically or found whole
     (ensure_store). Each failure is a UserError naming the store, never MLflow's retries or traceback.
     """
-    uri = uri or tracking_uri()
+    # A relative SQLite path names another file after a chdir: the cache (and the client) take the
+    # absolute one, or a client made in one folder would go on writing the store of another.
+    uri = absolute(uri or tracking_uri())
     if uri not in _clients:
         check_tracking_uri(uri)
         if is_remote(uri):

@@ -138,6 +138,7 @@ def test_job_id_and_gpus_read_slurms_environment() -> None:
 
 def test_requeue_outside_slurm_is_false_and_quiet(caplog: pytest.LogCaptureFixture) -> None:
     assert slurm.requeue_self({}) is False
+    caplog.clear()  # its INFO line, when an earlier test left the root logger at INFO
     env = {"SLURM_JOB_ID": "1", "PATH": "/nonexistent"}
     old = os.environ["PATH"]
     os.environ["PATH"] = "/nonexistent"  # scontrol cannot be found: False, one warning, no exception
