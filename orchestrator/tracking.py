@@ -799,8 +799,18 @@ def log_dataset(tracker: RunTracker, *, name: str, path: Path, digest: str, cont
         source = resolve_dataset_source(Path(path).resolve().as_uri())  # the "local" source: {"uri": ...}
     entity = Dataset(name=name, digest=digest, source_type=source._get_source_type(), source=source.to_json(),
                      profile=json.dumps(dict(profile), sort_keys=True) if profile is not None else None)
-    tracker._client.log_inputs(tracker.run_id, datasets=[
-        DatasetInput(dataset=entity, tags=[InputTag(key=MLFLOW_DATASET_CONTEXT, value=context)])])
+    inputs = [DatasetInput(dataset=entity, tags=[InputTag(key=MLFLOW_DATASET_CONTEXT, value=context)])]
+    for attempt in range(3):
+        try:
+            tracker._client.log_inputs(tracker.run_id, datasets=inputs)
+            return
+        except Exception as err:  # MlflowException or SQLAlchemy's IntegrityError, by store
+            # Two workers starting their first runs of an experiment at once both insert the dataset
+            # row (a SQLite store: "UNIQUE constraint failed: datasets..."); the second attempt finds
+            # the row the other one wrote and links this run to it.
+            if "UNIQUE constraint" not in str(err) and "IntegrityError" not in str(err) or attempt == 2:
+                raise
+            time.sleep(0.2 * (attempt + 1))
 
 
 def run_datasets(run_id: str, *, uri: str | None = None) -> list[dict[str, str]]:

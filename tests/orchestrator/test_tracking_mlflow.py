@@ -219,3 +219,27 @@ def test_cli_system_metrics_flag_reaches_the_run(tmp_path_factory: pytest.TempPa
     [run] = tracking.find_runs(experiment="sm", uri=uri)
     assert "system/cpu_utilization_percentage" in run.metrics, sorted(run.metrics)
     assert run.tags["mlflow.source.name"] == "i2ploc train"
+
+
+def test_a_dataset_row_written_by_another_worker_at_the_same_moment_is_retried(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two workers' first runs of an experiment insert the same dataset row at once; the loser's
+    insert fails on SQLite's UNIQUE constraint (seen in CI: the run ended FAILED). The retry links
+    the run to the row the other wrote."""
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    tracker = tracking.start_run(experiment="race", run_name="r", tags={})
+    real = tracker._client.log_inputs
+    calls = []
+
+    def first_loses(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            real(*args, **kwargs)  # the other worker's insert lands first ...
+            raise RuntimeError("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tracker._client, "log_inputs", first_loses)
+    tracking.log_dataset(tracker, name="d", path=tmp_path, digest="abc", context="train")
+    assert len(calls) == 2
+    assert [d["digest"] for d in tracking.run_datasets(tracker.run_id)] == ["abc"]
+    tracker.terminate(status="FINISHED")
